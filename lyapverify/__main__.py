@@ -1,0 +1,3 @@
+from lyapverify.cli import main
+
+raise SystemExit(main())

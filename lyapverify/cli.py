@@ -1,0 +1,128 @@
+"""Command line: ``lyapverify run SPEC.yaml`` (and ``--version``).
+
+Exit codes (DESIGN.md): 0 verified/certified, 1 falsified, 2 bad input or usage,
+3 unknown. A user's own mistake is one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from pathlib import Path
+
+from lyapverify import __version__
+from lyapverify.errors import UserError
+from lyapverify.tasks import TASKS, RunContext, TaskResult
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="lyapverify",
+        description="Certify stability of learned controllers with generalized Lyapunov functions.",
+    )
+    p.add_argument("--version", action="version", version=f"lyapverify {__version__}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
+
+    tasks = ", ".join(f"{k}" for k in sorted(TASKS))
+    run = sub.add_parser("run", help=f"run the job a spec describes (tasks: {tasks})")
+    run.add_argument("spec", type=Path, help="YAML job spec")
+    run.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the report here")
+    run.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    run.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds; overrides the spec's timeout",
+    )
+    run.add_argument(
+        "--seed", type=int, default=None, metavar="N", help="overrides the spec's seed"
+    )
+    run.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="folder for figures and exports"
+    )
+    run.add_argument(
+        "--resume", action="store_true", help="continue an interrupted run from its checkpoint"
+    )
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def _check_device(device: str) -> None:
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError("--device cuda: no CUDA device is available on this machine")
+
+
+def run_spec(spec_path: Path, ctx: RunContext) -> tuple[dict, TaskResult]:
+    """Validate a spec, run its task and return (full report, runner result)."""
+    from lyapverify.report import build_report
+    from lyapverify.spec import load_spec
+
+    t0 = time.perf_counter()
+    if ctx.timeout is not None and not ctx.timeout > 0:
+        raise UserError(f"--timeout: must be positive, got {ctx.timeout}")
+    loaded = load_spec(spec_path)
+    _check_device(ctx.device)
+    module, name = TASKS[loaded.task].runner.split(":")
+    runner = getattr(importlib.import_module(module), name)
+    result: TaskResult = runner(loaded.model, ctx)
+    report = build_report(loaded.task, result.report, loaded.dump(), time.perf_counter() - t0)
+    return report, result
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from lyapverify.report import exit_code, write_json
+
+    ctx = RunContext(
+        spec_path=args.spec,
+        device=args.device,
+        seed=args.seed,
+        timeout=args.timeout,
+        json_out=args.json,
+        out_dir=args.out,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    report, result = run_spec(args.spec, ctx)
+    if args.json is not None:
+        write_json(report, args.json)
+    if result.table:
+        print(result.table)
+    print(f"status: {report['status']}  ({report['timing']['total_s']:.1f} s)")
+    return exit_code(report["status"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+    except UserError as err:
+        print(f"lyapverify: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "lyapverify: interrupted (finished work is checkpointed; rerun with --resume)",
+            file=sys.stderr,
+        )
+        return 130
+    parser.error(f"unknown command {args.command!r}")
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
