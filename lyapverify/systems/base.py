@@ -1,0 +1,98 @@
+"""The plant interface every system implements.
+
+A :class:`System` is a discrete-time plant ``x_{k+1} = f(x_k, u_k)`` (eq:controlled_system),
+written with torch ops only so that it can be batched, differentiated, exported to ONNX
+and bounded by the bound engine. Built-in systems use explicit Euler with ``dt``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from lyapverify.errors import SpecError
+
+
+class System(nn.Module):
+    """Discrete-time plant ``f(x, u)``.
+
+    Subclasses set the class attributes, define ``defaults`` (the parameters, each
+    overridable from the spec) and implement :meth:`step`.
+
+    Buffers (float tensors, moved with ``.to(device, dtype)``):
+      ``x_eq [n]``, ``u_eq [m]``: the equilibrium, ``f(x_eq, u_eq) = x_eq``;
+      ``u_lower [m]``, ``u_upper [m]``: control limits (may be +-inf);
+      ``domain_lower [n]``, ``domain_upper [n]``: the default domain X.
+    """
+
+    name: ClassVar[str] = "system"
+    state_names: ClassVar[tuple[str, ...]] = ()
+    control_names: ClassVar[tuple[str, ...]] = ()
+    defaults: ClassVar[dict[str, Any]] = {}
+
+    def __init__(self, params: Mapping[str, Any] | None = None, *, where: str = "system.params"):
+        super().__init__()
+        params = dict(params or {})
+        unknown = sorted(set(params) - set(self.defaults))
+        if unknown:
+            raise SpecError(
+                f"unknown parameter {unknown[0]!r} for system {self.name!r}; "
+                f"expected one of {', '.join(sorted(self.defaults))}",
+                where=where,
+            )
+        self.params: dict[str, Any] = {**self.defaults, **params}
+
+    # -- to implement -------------------------------------------------------------------
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``x: [B, n]``, ``u: [B, m]`` -> ``x_next: [B, n]``."""
+        raise NotImplementedError
+
+    # -- common -------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return int(self.x_eq.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.u_eq.shape[0])
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.step(x, u)
+
+    def set_limits(
+        self,
+        *,
+        x_eq: Any,
+        u_eq: Any,
+        u_lower: Any,
+        u_upper: Any,
+        domain_lower: Any,
+        domain_upper: Any,
+    ) -> None:
+        """Register the equilibrium, control limits and default domain as buffers."""
+        for key, val in dict(
+            x_eq=x_eq,
+            u_eq=u_eq,
+            u_lower=u_lower,
+            u_upper=u_upper,
+            domain_lower=domain_lower,
+            domain_upper=domain_upper,
+        ).items():
+            self.register_buffer(key, torch.as_tensor(val, dtype=torch.get_default_dtype()))
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-safe description for reports."""
+        return {
+            "name": self.name,
+            "params": {k: v for k, v in self.params.items()},
+            "state_names": list(self.state_names),
+            "x_eq": self.x_eq.tolist(),
+            "u_eq": self.u_eq.tolist(),
+            "u_lower": self.u_lower.tolist(),
+            "u_upper": self.u_upper.tolist(),
+            "domain_lower": self.domain_lower.tolist(),
+            "domain_upper": self.domain_upper.tolist(),
+        }
