@@ -36,9 +36,10 @@ class ModelError(UserError):
 class UnsupportedOperatorError(ModelError):
     """An ONNX operator the bound engine has no rule for; names op type and node."""
 
-    def __init__(self, op_type: str, node_name: str, where: str | None = None):
+    def __init__(
+        self, op_type: str, node_name: str, where: str | None = None, detail: str | None = None
+    ):
         self.op_type = op_type
         self.node_name = node_name
-        super().__init__(
-            f"unsupported ONNX operator {op_type!r} at node {node_name!r}", where=where
-        )
+        msg = f"unsupported ONNX operator {op_type!r} at node {node_name!r}"
+        super().__init__(f"{msg} ({detail})" if detail else msg, where=where)

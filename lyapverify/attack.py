@@ -1,0 +1,433 @@
+"""PGD falsifier for the M-step condition (eq:verifier_condition).
+
+- :func:`find_counterexamples`: batched projected gradient ascent on
+  :func:`lyapverify.unroll.violation` from uniform starts in X minus the origin box;
+  cheap enough for every training epoch.
+- :func:`attack_boxes`: a few PGD steps inside each of a batch of boxes (for BaB).
+- :func:`recheck_by_simulation`: re-simulate candidate points in float64 with the plain
+  system / controller / V (not the exported graph) and confirm the violation.
+- :func:`falsified_level`: a level rho_f such that the condition fails for every
+  rho > rho_f, with its witness (the upper end of a rho bisection).
+
+All search is seeded (``seed``) and runs on the condition's device and dtype.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from lyapverify.certificate import generalized_decrease, rollout
+from lyapverify.unroll import UnrolledCondition, failure_reason, violation
+
+
+@dataclass
+class Counterexamples:
+    """States where PGD found the condition violated, worst first.
+
+    ``x: [K, n]``, ``violation: [K]`` (> 0), ``y: [K, n_outputs]`` (the condition's outputs);
+    ``best_violation`` is the largest violation reached by any start (<= 0 when none was
+    found: how close the search came).
+    """
+
+    x: torch.Tensor
+    violation: torch.Tensor
+    y: torch.Tensor
+    best_violation: float
+    n_starts: int
+    steps: int
+    restarts: int
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.x.shape[0])
+
+
+def _as_condition(target: Any, rho: float | None) -> tuple[UnrolledCondition, Any]:
+    """The condition to attack and the problem (or None); a bare condition is shallow-copied
+    when ``rho`` is given, so that the caller's level is left alone."""
+    from lyapverify.problem import VerificationProblem
+
+    if isinstance(target, VerificationProblem):
+        return target.condition_module(rho), target
+    if rho is not None:
+        target = copy.copy(target)  # shares the networks; gets its own rho buffer
+        target._buffers = dict(target._buffers)
+        target._buffers["rho"] = torch.full_like(target.rho, float(rho))
+    return target, None
+
+
+def _gen(seed: int | None, device: torch.device) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(int(seed) if seed is not None else int(torch.randint(0, 2**31 - 1, (1,))))
+    return g
+
+
+def _uniform(n: int, lo: torch.Tensor, up: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    u = torch.rand(n, lo.numel(), generator=g, device=lo.device, dtype=lo.dtype)
+    return lo + (up - lo) * u
+
+
+def project_out_of_hole(x: torch.Tensor, center: torch.Tensor, h: float) -> torch.Tensor:
+    """Move points with ``max_i |x_i - c_i| < h`` to the nearest point of the hole's surface."""
+    if h <= 0:
+        return x
+    d = x - center
+    inside = d.abs().max(dim=1).values < h
+    if not bool(inside.any()):
+        return x
+    j = d.abs().argmax(dim=1, keepdim=True)
+    dj = d.gather(1, j)
+    pushed = d.scatter(1, j, torch.where(dj >= 0, torch.full_like(dj, h), torch.full_like(dj, -h)))
+    return torch.where(inside[:, None], center + pushed, x)
+
+
+def sample_region(
+    n: int,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    h: float,
+    center: torch.Tensor,
+    g: torch.Generator,
+    max_rounds: int = 64,
+) -> torch.Tensor:
+    """``n`` uniform samples of ``[lower, upper]`` minus the open hole (rejection sampling)."""
+    out, k = [], 0
+    for _ in range(max_rounds):
+        x = _uniform(max(n - k, 16) + 16, lower, upper, g)
+        if h > 0:
+            x = x[(x - center).abs().max(dim=1).values >= h]
+        out.append(x[: n - k])
+        k += out[-1].shape[0]
+        if k >= n:
+            break
+    x = torch.cat(out)
+    if x.shape[0] < n:  # hole nearly fills the box: project the rest onto its surface
+        extra = project_out_of_hole(_uniform(n - x.shape[0], lower, upper, g), center, h)
+        x = torch.cat([x, torch.minimum(torch.maximum(extra, lower), upper)])
+    return x
+
+
+def _pgd(
+    cond: nn.Module,
+    x: torch.Tensor,
+    lo: torch.Tensor,
+    up: torch.Tensor,
+    steps: int,
+    step0: torch.Tensor,
+    tol: float,
+    method: str,
+    hole: float,
+    center: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ascend ``violation`` from ``x: [B, n]``, clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``).
+
+    Returns the best point of each start, its violation and outputs. Step sizes decay
+    geometrically from ``step0`` to ``step0 / 100``.
+    """
+    best_x = x.detach().clone()
+    with torch.no_grad():
+        best_y = cond(best_x)
+    best_v = violation(best_y, tol)
+    m = torch.zeros_like(x)
+    v2 = torch.zeros_like(x)
+    decay = (0.01) ** (1.0 / max(steps - 1, 1))
+    for k in range(steps):
+        xg = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            y = cond(xg)
+            v = violation(y, tol)
+            (grad,) = torch.autograd.grad(v.sum(), xg)
+        grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+        with torch.no_grad():
+            better = v > best_v
+            best_v = torch.where(better, v.detach(), best_v)
+            best_x = torch.where(better[:, None], xg.detach(), best_x)
+            best_y = torch.where(better[:, None], y.detach(), best_y)
+            lr = step0 * decay**k
+            if method == "adam":
+                m = 0.9 * m + 0.1 * grad
+                v2 = 0.999 * v2 + 0.001 * grad * grad
+                mh = m / (1 - 0.9 ** (k + 1))
+                vh = v2 / (1 - 0.999 ** (k + 1))
+                x = x + lr * mh / (vh.sqrt() + 1e-12)
+            else:
+                x = x + lr * torch.sign(grad)
+            x = torch.minimum(torch.maximum(x, lo), up)
+            x = torch.minimum(torch.maximum(project_out_of_hole(x, center, hole), lo), up)
+    with torch.no_grad():
+        y = cond(x)
+        v = violation(y, tol)
+        better = v > best_v
+        best_v = torch.where(better, v, best_v)
+        best_x = torch.where(better[:, None], x, best_x)
+        best_y = torch.where(better[:, None], y, best_y)
+    return best_x, best_v, best_y
+
+
+def _default(value: Any, problem: Any, attr: str, fallback: Any) -> Any:
+    if value is not None:
+        return value
+    return getattr(problem, attr) if problem is not None else fallback
+
+
+def find_counterexamples(
+    target: Any,
+    lower: torch.Tensor | None = None,
+    upper: torch.Tensor | None = None,
+    *,
+    n_starts: int = 4096,
+    steps: int = 50,
+    restarts: int = 1,
+    step_size: str | float = "auto",
+    tol: float | None = None,
+    origin_box: float | None = None,
+    seed: int | None = None,
+    device: Any = None,
+    method: str = "sign",
+    rho: float | None = None,
+    max_return: int | None = None,
+) -> Counterexamples:
+    """States violating eq:verifier_condition, found by PGD, worst first.
+
+    ``target``: a :class:`~lyapverify.problem.VerificationProblem` or an
+    :class:`~lyapverify.unroll.UnrolledCondition`. ``lower``/``upper`` (``[n]``) default to
+    the condition's domain; ``tol`` and ``origin_box`` to the problem's (0 for a bare
+    condition); ``rho`` overrides the problem's / condition's level. Starts are uniform in
+    the box minus the open origin box; ``restarts`` rounds of ``n_starts`` each;
+    ``method`` is ``"sign"`` (sign gradient) or ``"adam"``; ``step_size="auto"`` is 1/8
+    of each box width, decaying to 1/800. The result holds only points with violation > 0
+    in the condition's dtype; confirm them with :func:`recheck_by_simulation`.
+    """
+    if method not in ("sign", "adam"):
+        raise ValueError(f"method must be 'sign' or 'adam', got {method!r}")
+    t0 = time.perf_counter()
+    cond, problem = _as_condition(target, rho)
+    if device is not None and torch.device(device) != cond.lower.device:
+        cond = copy.deepcopy(cond).to(device)
+    dev, dtype = cond.lower.device, cond.lower.dtype
+    lo = (cond.lower if lower is None else torch.as_tensor(lower)).to(dev, dtype).reshape(-1)
+    up = (cond.upper if upper is None else torch.as_tensor(upper)).to(dev, dtype).reshape(-1)
+    tol = float(_default(tol, problem, "tolerance", 0.0))
+    hole = float(_default(origin_box, problem, "origin_box", 0.0))
+    center = cond.x_eq.to(dev, dtype)
+    step0 = (up - lo) / 8.0 if step_size == "auto" else torch.full_like(lo, float(step_size))
+    g = _gen(seed, dev)
+    xs, vs, ys = [], [], []
+    best = -math.inf
+    for _ in range(int(restarts)):
+        x0 = sample_region(int(n_starts), lo, up, hole, center, g)
+        bx, bv, by = _pgd(cond, x0, lo, up, int(steps), step0, tol, method, hole, center)
+        best = max(best, float(bv.max()))
+        keep = bv > 0
+        xs.append(bx[keep])
+        vs.append(bv[keep])
+        ys.append(by[keep])
+    x, v, y = torch.cat(xs), torch.cat(vs), torch.cat(ys)
+    order = torch.argsort(v, descending=True)
+    if max_return is not None:
+        order = order[: int(max_return)]
+    return Counterexamples(
+        x=x[order].detach(),
+        violation=v[order].detach(),
+        y=y[order].detach(),
+        best_violation=best,
+        n_starts=int(n_starts),
+        steps=int(steps),
+        restarts=int(restarts),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def attack_boxes(
+    condition: nn.Module,
+    lows: torch.Tensor,
+    ups: torch.Tensor,
+    *,
+    steps: int = 5,
+    restarts: int = 1,
+    step_size: str | float = "auto",
+    tol: float = 0.0,
+    seed: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-box PGD: ``lows, ups: [B, n]`` -> (best point ``[B, n]``, its violation ``[B]``).
+
+    Restart 0 starts at the box centres, further restarts at uniform points of each box;
+    every point stays in its own box. Violation > 0 means a candidate counterexample (in the
+    condition's dtype; confirm with :func:`recheck_by_simulation`). Boxes are assumed to lie
+    outside the origin box (as BaB's boxes do).
+    """
+    dev, dtype = condition.lower.device, condition.lower.dtype
+    lows, ups = lows.to(dev, dtype), ups.to(dev, dtype)
+    B, n = lows.shape
+    R = max(int(restarts), 1)
+    g = _gen(seed, dev)
+    starts = [(lows + ups) / 2]
+    for _ in range(R - 1):
+        starts.append(lows + (ups - lows) * torch.rand(B, n, generator=g, device=dev, dtype=dtype))
+    x0 = torch.cat(starts)
+    lo, up = lows.repeat(R, 1), ups.repeat(R, 1)
+    step0 = (up - lo) / 4.0 if step_size == "auto" else torch.full_like(lo, float(step_size))
+    bx, bv, _ = _pgd(
+        condition,
+        x0,
+        lo,
+        up,
+        int(steps),
+        step0,
+        float(tol),
+        "sign",
+        0.0,
+        torch.zeros(n, device=dev, dtype=dtype),
+    )
+    bv = bv.reshape(R, B)
+    bx = bx.reshape(R, B, n)
+    idx = bv.argmax(dim=0)
+    ar = torch.arange(B, device=dev)
+    return bx[idx, ar], bv[idx, ar]
+
+
+@dataclass
+class Recheck:
+    """Float64 re-simulation of candidate points ``x: [K, n]``.
+
+    ``violation [K]`` (float64; > 0 iff a counterexample), ``confirmed [K]`` (violation > 0
+    and x in X minus the origin box), ``F``, ``V [K]``, ``states [K, M, n]``, ``reasons``.
+    """
+
+    x: torch.Tensor
+    violation: torch.Tensor
+    confirmed: torch.Tensor
+    F: torch.Tensor
+    V: torch.Tensor
+    states: torch.Tensor
+    reasons: list[str]
+
+    def first(self) -> dict[str, Any] | None:
+        """The worst confirmed counterexample as ``{"x", "reason", "V", "F", "violation"}``."""
+        idx = torch.nonzero(self.confirmed).reshape(-1)
+        if idx.numel() == 0:
+            return None
+        i = int(idx[torch.argmax(self.violation[idx])])
+        return {
+            "x": self.x[i].tolist(),
+            "reason": self.reasons[i],
+            "V": float(self.V[i]),
+            "F": float(self.F[i]),
+            "violation": float(self.violation[i]),
+            "trajectory": self.states[i].tolist(),
+        }
+
+
+def recheck_by_simulation(
+    problem: Any, x: torch.Tensor, *, rho: float | None = None, tol: float | None = None
+) -> Recheck:
+    """Confirm candidates by plain float64 simulation of the problem's own modules.
+
+    Uses copies of the system, controller and V in float64 on CPU (not the unrolled or
+    exported graph): ``F`` from :func:`lyapverify.certificate.generalized_decrease`, the
+    domain check of every ``x_{k+1..k+M}``, and ``V(x) < rho``.
+    """
+    p = problem.to(device="cpu", dtype=torch.float64)
+    if rho is None:
+        rho = problem.rho
+    rho = math.inf if rho is None else float(rho)
+    tol = float(problem.tolerance if tol is None else tol)
+    x = x.detach().to("cpu", torch.float64).reshape(-1, p.n)
+    with torch.no_grad():
+        xs = rollout(p.system, p.controller, x, p.M)  # [K, M, n]
+        F = generalized_decrease(p.lyapunov, xs, x, p.sigma, p.alpha)  # [K]
+        V = p.lyapunov(x).reshape(-1)
+    lo, up = p.lower.reshape(1, 1, -1), p.upper.reshape(1, 1, -1)
+    box_gap = torch.maximum(lo - tol - xs, xs - up - tol).amax(dim=(1, 2))  # > 0: leaves X
+    dec_gap = torch.maximum(F - tol, box_gap)
+    viol = torch.minimum(dec_gap, rho - V)
+    in_box = ((x >= p.lower) & (x <= p.upper)).all(dim=1)
+    outside_hole = (
+        (x - p.x_eq).abs().amax(dim=1) >= p.origin_box
+        if p.origin_box > 0
+        else torch.ones_like(in_box)
+    )
+    confirmed = (viol > 0) & in_box & outside_hole
+    # the same layout as UnrolledCondition, to name the failing row
+    margins = torch.cat(
+        [torch.cat([xs[:, i] - p.lower, p.upper - xs[:, i]], dim=1) for i in range(p.M)], dim=1
+    )
+    y = torch.cat([-F[:, None], margins, (V - rho)[:, None]], dim=1)
+    names = p.state_names()
+    reasons = [
+        failure_reason(y[i], tol, p.M, p.n, names) if bool(confirmed[i]) else ""
+        for i in range(x.shape[0])
+    ]
+    return Recheck(x=x, violation=viol, confirmed=confirmed, F=F, V=V, states=xs, reasons=reasons)
+
+
+@dataclass
+class LevelSearch:
+    """Result of :func:`falsified_level`.
+
+    ``falsified``: a level with a float64-confirmed witness (``V(witness) = falsified``, the
+    decrease side failing there), so the condition is false for every ``rho > falsified``;
+    ``None`` when PGD found no failure of the decrease side at all. ``clean``: the largest
+    level probed at which PGD found no counterexample (``None`` if none was), a candidate
+    for the verifier. ``probes``: ``[(rho, found)]`` in order.
+    """
+
+    falsified: float | None
+    witness: dict[str, Any] | None
+    clean: float | None
+    probes: list[tuple[float, bool]]
+
+
+def falsified_level(
+    problem: Any,
+    *,
+    rtol: float = 0.01,
+    max_rounds: int = 12,
+    rho_start: float = math.inf,
+    **pgd: Any,
+) -> LevelSearch:
+    """Bisect on rho with PGD for the smallest level at which the condition is falsified.
+
+    Start at ``rho_start`` (default: no level, i.e. the decrease side alone); each
+    confirmed counterexample lowers the falsified level to its V, each clean probe raises
+    the clean level; stop when they are within ``rtol`` or after ``max_rounds`` probes.
+    ``pgd`` goes to :func:`find_counterexamples` (seeded per probe unless given).
+    """
+    hi, witness, lo = None, None, 0.0
+    clean: float | None = None
+    probes: list[tuple[float, bool]] = []
+    rho = rho_start
+    for r in range(int(max_rounds)):
+        ce = find_counterexamples(problem, rho=rho, **{"seed": r, **pgd})
+        found = False
+        if len(ce) > 0:
+            rc = recheck_by_simulation(problem, ce.x, rho=math.inf)  # decrease side only
+            ok = rc.confirmed & (rc.V < rho)
+            if bool(ok.any()):
+                found = True
+                i = int(torch.nonzero(ok).reshape(-1)[torch.argmin(rc.V[ok])])
+                hi = float(rc.V[i])
+                witness = {
+                    "x": rc.x[i].tolist(),
+                    "V": hi,
+                    "F": float(rc.F[i]),
+                    "reason": rc.reasons[i],
+                }
+        probes.append((float(rho), found))
+        if not found:
+            if hi is None:
+                break  # the decrease side holds wherever PGD looked
+            lo = max(lo, float(rho))
+            clean = lo
+        if hi is not None and lo > 0 and hi - lo <= rtol * hi:
+            break
+        rho = 0.5 * (lo + hi) if lo > 0 else 0.8 * hi
+    return LevelSearch(falsified=hi, witness=witness, clean=clean, probes=probes)
