@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--resume", action="store_true", help="continue an interrupted run from its checkpoint"
     )
-    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument("--no-progress", action="store_true", help="no progress bars (they are off anyway when stderr is not a terminal)")
     return p
 
 
@@ -91,7 +91,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         json_out=args.json,
         out_dir=args.out,
         resume=args.resume,
-        progress=not args.no_progress,
+        progress=not args.no_progress and sys.stderr.isatty(),
     )
     report, result = run_spec(args.spec, ctx)
     if args.json is not None:
