@@ -1,4 +1,4 @@
-"""Command line: ``lyapverify run SPEC.yaml`` (and ``--version``).
+"""Command line: ``lyapverify run SPEC.yaml``, ``lyapverify batch SPEC...`` (and ``--version``).
 
 Exit codes (DESIGN.md): 0 verified/certified, 1 falsified, 2 bad input or usage,
 3 unknown. A user's own mistake is one line on stderr, never a traceback.
@@ -52,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="continue an interrupted run from its checkpoint"
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bars (they are off anyway when stderr is not a terminal)")
+    from lyapverify.batch import add_arguments as add_batch_arguments
+
+    batch = sub.add_parser("batch", help="run many specs on local workers or a Ray cluster")
+    add_batch_arguments(batch)
     return p
 
 
@@ -111,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return _cmd_run(args)
+        if args.command == "batch":
+            from lyapverify.batch import cmd_batch
+
+            return cmd_batch(args)
     except UserError as err:
         print(f"lyapverify: error: {err}", file=sys.stderr)
         return 2

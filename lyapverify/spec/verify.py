@@ -220,12 +220,57 @@ class VerifierSpec(StrictModel):
     dtype: Literal["float32", "float64"] = "float32"
     pgd_starts: int = 4096  # PGD falsifier before the search
     pgd_steps: int = 50
+    # -- branch-and-bound (lyapverify/bab.py) --
+    presplit: int = 256  # the root region is cut into about this many boxes
+    min_frontier: int = 1024  # small frontiers: split into 2^d children to fill a batch
+    max_split_dims: int = 4  # at most 2^max_split_dims children per box and iteration
+    split: Literal["sensitivity", "width"] = "sensitivity"  # split-dimension heuristic
+    parent_bounds: bool = False  # children reuse the parent's intermediate bounds (no gain)
+    attack_interval: int = 8  # PGD on the worst open boxes every N iterations (0: off)
+    attack_boxes: int = 64
+    attack_steps: int = 10
+    attack_restarts: int = 2
+    fp32_margin: NonNegativeFloat = 1e-3  # relative margin a float32-proven box needs
+    fp64_margin: NonNegativeFloat = 1e-12  # ... and a float64-proven box
+    fp64_batch: int = 256  # the float64 queue runs once this many boxes wait in it
+    max_frontier: int = 2_000_000  # open boxes at most (beyond: stop with unknown)
+    checkpoint_interval: NonNegativeFloat = 30.0  # seconds between checkpoints (0: always)
+    rho_rtol: PositiveFloat = 0.01  # rho: auto stops when (hi - lo) <= rho_rtol * hi
+    sample_check: int = 10_000  # float64 samples re-checked after a proof (0: off)
+    threads: int = 1  # torch CPU threads of `lyapverify run` (OpenMP spinning hurts shared CPUs)
 
-    @field_validator("batch_size", "pgd_starts", "pgd_steps")
+    @field_validator(
+        "batch_size",
+        "pgd_starts",
+        "pgd_steps",
+        "presplit",
+        "min_frontier",
+        "max_split_dims",
+        "attack_boxes",
+        "attack_steps",
+        "attack_restarts",
+        "max_frontier",
+        "threads",
+        "fp64_batch",
+    )
     @classmethod
     def _positive(cls, v: int) -> int:
         if v < 1:
             raise ValueError(f"must be at least 1, got {v}")
+        return v
+
+    @field_validator("attack_interval", "sample_check")
+    @classmethod
+    def _non_negative(cls, v: int) -> int:
+        if v < 0:
+            raise ValueError(f"must be at least 0, got {v}")
+        return v
+
+    @field_validator("max_split_dims")
+    @classmethod
+    def _split_dims(cls, v: int) -> int:
+        if v > 8:
+            raise ValueError(f"must be at most 8 (2^8 children per box), got {v}")
         return v
 
 

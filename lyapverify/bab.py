@@ -1,0 +1,1019 @@
+"""Input-split branch-and-bound for the disjunctive M-step condition (eq:verifier_condition).
+
+What is proven
+--------------
+The exported graph ``y = g(x)`` of :class:`lyapverify.unroll.UnrolledCondition` (rows
+``y_0 = -F``, the ``2 M n`` box margins, ``y_{K-1} = V - rho_g``) is the object of the proof:
+:class:`ConditionGraph` exports it with :func:`lyapverify.export.to_onnx`, checks the file
+against onnxruntime (:func:`lyapverify.export.check_onnx`) and builds the bound engine's
+:class:`~lyapverify.bounds.BoundedGraph` from that ONNX file. On every box of X minus the
+open origin box (``problem.region_boxes()``, rounded outward to the working precision) one
+side of the disjunction must hold on the whole box::
+
+    level side:     lb(y_{K-1}) + rho_g - rho >= 0                    (V >= rho on the box)
+    decrease side:  lb(y_s) >= -tol for every s < K-1                 (-F >= -tol, x_{k+i} in X)
+
+``rho`` enters only as the offset ``rho_g - rho`` of the last row, so one graph serves a whole
+rho bisection (:meth:`BaBState.reactivate` re-queues the leaves a new level no longer proves).
+
+Search
+------
+Boxes are bounded in large batches: IBP first (cheap, intersected with the parent's
+intermediate bounds), then CROWN (or alpha-CROWN) on the boxes IBP leaves open, every row of
+the disjunction in one call, ``lb = max(IBP, CROWN, parent lb)`` row by row (sound: a child is
+a subset of its parent). An open box is split by a bound-sensitivity score computed from
+CROWN's ``lA`` (:func:`split_scores`): the clause closest to being proven is chosen, and its
+unproven rows spread their normalised gap over the input dimensions in proportion to their
+linear slack ``|lA_{s,i}| w_i / 2``. When the frontier is small each box is split along
+several dimensions at once (greedy on the score, halving a dimension's score when it is cut),
+and the root region is presplit, so that no bound call runs on a handful of boxes.
+
+Falsification: PGD before the search (the caller), the centre of every open box (one forward
+pass of the same graph, free), and :func:`lyapverify.attack.attack_boxes` on the worst open
+boxes every ``attack_interval`` iterations. A candidate counts only after
+:func:`lyapverify.attack.recheck_by_simulation` confirms it in float64 by plain simulation.
+
+Float soundness
+---------------
+The engine computes bounds in the working precision without outward rounding. A leaf proven
+in float32 counts only when its proving margin exceeds ``fp32_margin * S`` row by row, ``S``
+a magnitude scale of the row's computation (:func:`row_scale`: ``1 + |lb| + |ub|``, plus twice
+the box's ``|V|`` bound for ``-F``, a difference of V values, and twice the domain's largest
+``|bound|`` for the margins ``x_{k+i} - lo``). Leaves proven with a smaller margin are
+re-bounded from scratch in float64 (no float32 parent bounds are reused) and count when the
+float64 margin exceeds ``fp64_margin * S``; otherwise their subtree continues in float64.
+Float32 and float64 boxes live in separate queues. Calibration (``tools``-free, measured on
+the six external cases and the flagship, boxes of width 1e-5..1e-2): float32 CROWN/IBP lower
+bounds exceeded the float64-evaluated minimum of 200 sampled points per box by at most
+``1e-5 S``, so the default ``fp32_margin = 1e-3`` leaves a factor of about 100. The bounds hold
+for the real-number semantics of the exported graph (its float32 weights); the region boxes
+are rounded outward (``nextafter``) so that they cover X minus the spec's origin box exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lyapverify.errors import LyapverifyError
+
+STATE_VERSION = 1
+
+
+class GraphMismatchError(LyapverifyError):
+    """The bound engine's evaluation of the exported graph disagrees with onnxruntime (a bug)."""
+
+
+# --------------------------------------------------------------------------------------
+# configuration and results
+# --------------------------------------------------------------------------------------
+@dataclass
+class BaBConfig:
+    """Branch-and-bound settings (the spec's ``verifier:`` section, :class:`VerifierSpec`)."""
+
+    method: str = "crown"  # bound of the boxes IBP leaves open: ibp | crown | alpha-crown
+    batch_size: int = 4096  # boxes per bound call
+    dtype: str = "float32"  # working precision: float32 (float64 re-checks) | float64
+    presplit: int = 256  # the root region is cut into about this many boxes
+    min_frontier: int = 1024  # split into 2^d children so that a batch has about this many
+    max_split_dims: int = 4  # at most 2^4 children per box and iteration
+    split: str = "sensitivity"  # sensitivity (lA-based) | width
+    parent_bounds: bool = False  # intersect children's intermediate bounds with the parent's
+    attack_interval: int = 8  # PGD on the worst open boxes every N iterations (0 = off)
+    attack_boxes: int = 64
+    attack_steps: int = 10
+    attack_restarts: int = 2
+    fp32_margin: float = 1e-3  # relative margin a float32 leaf needs (else float64 re-bound)
+    fp64_margin: float = 1e-12  # relative margin a float64 leaf needs
+    fp64_batch: int = 256  # run the float64 queue once this many boxes wait in it
+    max_frontier: int = 2_000_000  # open boxes kept at most (beyond: stop, unknown)
+    checkpoint_interval: float = 30.0  # seconds between checkpoints (0: every iteration)
+    seed: int = 0
+
+    @classmethod
+    def from_spec(cls, v: Any, seed: int = 0) -> BaBConfig:
+        """From a :class:`lyapverify.spec.verify.VerifierSpec`."""
+        kw = {k: getattr(v, k) for k in cls.__dataclass_fields__ if hasattr(v, k)}
+        kw["seed"] = int(seed)
+        return cls(**kw)
+
+
+@dataclass
+class BaBResult:
+    """Outcome of one :meth:`BranchAndBound.run` at level ``rho``.
+
+    ``status``: verified | falsified | unknown; ``counterexample``: the float64-confirmed
+    point (``{"x", "reason", "V", "F", "violation", ...}``) when falsified; volumes in the
+    units of X (``proven + undecided = region`` up to rounding); ``stats``: counters.
+    """
+
+    status: str
+    rho: float
+    counterexample: dict[str, Any] | None
+    proven_volume: float
+    undecided_volume: float
+    region_volume: float
+    stats: dict[str, Any]
+    reason: str = ""
+
+
+# --------------------------------------------------------------------------------------
+# the exported graph
+# --------------------------------------------------------------------------------------
+def _outward(lo: torch.Tensor, up: torch.Tensor, dtype: torch.dtype):
+    """Cast float64 boxes to ``dtype`` rounding lower bounds down and upper bounds up."""
+    lo64, up64 = lo.double(), up.double()
+    l, u = lo64.to(dtype), up64.to(dtype)
+    if dtype != torch.float64:
+        l = torch.where(l.double() > lo64, torch.nextafter(l, torch.full_like(l, -math.inf)), l)
+        u = torch.where(u.double() < up64, torch.nextafter(u, torch.full_like(u, math.inf)), u)
+    return l, u
+
+
+class ConditionGraph:
+    """The exported condition graph, checked, ready to bound in float32 and float64.
+
+    ``problem``: a :class:`lyapverify.problem.VerificationProblem`; ``rho_graph``: the level
+    baked into the last output (``y_{K-1} = V - rho_graph``); ``path``: where the ONNX file is
+    written (optional). Attributes: ``model`` (onnx.ModelProto), ``sha256``, ``check`` (the
+    onnxruntime comparison), ``K``, ``n``.
+    """
+
+    def __init__(
+        self,
+        problem: Any,
+        rho_graph: float = 0.0,
+        *,
+        device: Any = "cpu",
+        path: str | Path | None = None,
+        check_samples: int = 2048,
+        seed: int = 0,
+        domain: tuple[Any, Any] | None = None,
+    ):
+        from lyapverify.bounds import BoundedGraph
+        from lyapverify.export import check_onnx, run_onnxruntime, to_onnx
+
+        self.problem = problem
+        self.rho_graph = float(rho_graph)
+        # X exactly as the spec wrote it (float64), for the region's outward rounding
+        if domain is None:
+            domain = (problem.lower, problem.upper)
+        self.lower64 = torch.as_tensor(domain[0], dtype=torch.float64).reshape(-1).cpu()
+        self.upper64 = torch.as_tensor(domain[1], dtype=torch.float64).reshape(-1).cpu()
+        self.device = torch.device(device)
+        p32 = problem.to(device="cpu", dtype=torch.float32)
+        cond = p32.condition_module(self.rho_graph).eval()
+        self.K = int(cond.n_outputs)
+        self.n = int(cond.n)
+        self.M = int(cond.M)
+        g = torch.Generator().manual_seed(int(seed))
+        lo, up = p32.lower, p32.upper
+        x = lo + (up - lo) * torch.rand(check_samples, self.n, generator=g)
+        corners = torch.stack([lo, up, 0.5 * (lo + up)])
+        x = torch.cat([x, corners, p32.x_eq.reshape(1, -1)])
+        self.model = to_onnx(cond, x[:8], path, input_names=["x"], output_names=["y"])
+        self.path = Path(path) if path is not None else None
+        self.sha256 = hashlib.sha256(self.model.SerializeToString()).hexdigest()
+        self.check = check_onnx(self.model, cond, x)
+        self._graphs: dict[torch.dtype, Any] = {}
+        self._BoundedGraph = BoundedGraph
+        # the bound engine evaluates the same file as onnxruntime (what we bound is what runs)
+        ref = torch.as_tensor(run_onnxruntime(self.model, x), dtype=torch.float64)
+        got = self.graph(torch.float32).forward(x.to(self.device)).double().cpu()
+        scale = ref.abs().amax(dim=0).clamp(min=1.0)
+        err = float(((got - ref).abs() / scale).max())
+        self.check["engine_max_scaled_err"] = err
+        if not err <= 1e-4:
+            raise GraphMismatchError(
+                f"bound engine and onnxruntime disagree on the exported condition graph "
+                f"(max column-scaled error {err:.3g})"
+            )
+
+    def graph(self, dtype: torch.dtype):
+        """The :class:`BoundedGraph` in ``dtype`` (built once from the ONNX model)."""
+        if dtype not in self._graphs:
+            self._graphs[dtype] = self._BoundedGraph(self.model, dtype=dtype, device=self.device)
+        return self._graphs[dtype]
+
+    @property
+    def level_index(self) -> int:
+        return self.K - 1
+
+    def region64(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """X minus the open origin box as float64 boxes ``([R, n], [R, n])``, on the CPU."""
+        from lyapverify.problem import domain_minus_hole
+
+        p = self.problem
+        return domain_minus_hole(
+            self.lower64, self.upper64, float(p.origin_box), p.x_eq.double().cpu()
+        )
+
+
+# --------------------------------------------------------------------------------------
+# boxes
+# --------------------------------------------------------------------------------------
+@dataclass
+class Boxes:
+    """Boxes of one precision with what is known about them.
+
+    ``lo, up: [B, n]``; ``lb: [B, K]`` the best lower bound of each row known on the box
+    (graph units: the last row is ``V - rho_g``); ``scale: [B, K]`` the magnitude scale of the
+    computation that produced each ``lb`` entry (float soundness rule); ``inter``: the
+    engine's :class:`~lyapverify.bounds.Intermediate` of a superset box (the parent's), or None.
+    """
+
+    lo: torch.Tensor
+    up: torch.Tensor
+    lb: torch.Tensor
+    scale: torch.Tensor
+    inter: Any = None
+
+    def __len__(self) -> int:
+        return int(self.lo.shape[0])
+
+    def select(self, idx: torch.Tensor) -> Boxes:
+        inter = self.inter.select(idx) if self.inter is not None else None
+        return Boxes(self.lo[idx], self.up[idx], self.lb[idx], self.scale[idx], inter)
+
+    def volume(self) -> float:
+        if len(self) == 0:
+            return 0.0
+        return float(torch.prod(self.up.double() - self.lo.double(), dim=1).sum())
+
+    def strip(self) -> Boxes:
+        return Boxes(self.lo, self.up, self.lb, self.scale, None)
+
+    def to(self, device: Any) -> Boxes:
+        inter = self.inter.to(device) if self.inter is not None else None
+        return Boxes(
+            self.lo.to(device), self.up.to(device), self.lb.to(device), self.scale.to(device), inter
+        )
+
+    @staticmethod
+    def empty(n: int, K: int, dtype: torch.dtype, device: Any) -> Boxes:
+        z = torch.zeros(0, n, dtype=dtype, device=device)
+        return Boxes(
+            z,
+            z.clone(),
+            torch.zeros(0, K, dtype=dtype, device=device),
+            torch.zeros(0, K, dtype=torch.float64, device=device),
+        )
+
+    @staticmethod
+    def cat(parts: list[Boxes]) -> Boxes:
+        parts = [p for p in parts if len(p) > 0] or parts[:1]
+        if len(parts) == 1:
+            return parts[0]
+        inter = None
+        if all(p.inter is not None for p in parts):
+            from lyapverify.bounds import Intermediate
+
+            inter = Intermediate.cat([p.inter for p in parts])
+        return Boxes(
+            torch.cat([p.lo for p in parts]),
+            torch.cat([p.up for p in parts]),
+            torch.cat([p.lb for p in parts]),
+            torch.cat([p.scale for p in parts]),
+            inter,
+        )
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {
+            "lo": self.lo.detach().cpu(),
+            "up": self.up.detach().cpu(),
+            "lb": self.lb.detach().cpu(),
+            "scale": self.scale.detach().cpu(),
+        }
+
+    @staticmethod
+    def from_state(d: dict[str, torch.Tensor], dtype: torch.dtype, device: Any) -> Boxes:
+        return Boxes(
+            d["lo"].to(device, dtype),
+            d["up"].to(device, dtype),
+            d["lb"].to(device, dtype),
+            d["scale"].to(device, torch.float64),
+        )
+
+
+class Queue:
+    """A LIFO of :class:`Boxes` chunks (children are pushed as one chunk)."""
+
+    def __init__(self, chunks: list[Boxes] | None = None):
+        self.chunks = [c for c in (chunks or []) if len(c) > 0]
+
+    def __len__(self) -> int:
+        return sum(len(c) for c in self.chunks)
+
+    def push(self, boxes: Boxes) -> None:
+        if len(boxes) > 0:
+            self.chunks.append(boxes)
+
+    def pop(self, k: int) -> Boxes | None:
+        """Up to ``k`` boxes from the top (mixed parent-bound availability is stripped)."""
+        taken: list[Boxes] = []
+        need = int(k)
+        while need > 0 and self.chunks:
+            c = self.chunks[-1]
+            if len(c) <= need:
+                taken.append(self.chunks.pop())
+                need -= len(c)
+            else:
+                cut = len(c) - need
+                idx_keep = torch.arange(cut, device=c.lo.device)
+                idx_take = torch.arange(cut, len(c), device=c.lo.device)
+                taken.append(c.select(idx_take))
+                self.chunks[-1] = c.select(idx_keep)
+                need = 0
+        if not taken:
+            return None
+        if len({t.inter is None for t in taken}) > 1:
+            taken = [t.strip() for t in taken]
+        return Boxes.cat(taken)
+
+    def volume(self) -> float:
+        return sum(c.volume() for c in self.chunks)
+
+    def all(self) -> Boxes | None:
+        if not self.chunks:
+            return None
+        return Boxes.cat([c.strip() for c in self.chunks])
+
+
+# --------------------------------------------------------------------------------------
+# decisions (eq:verifier_condition on boxes) and the float rule
+# --------------------------------------------------------------------------------------
+def row_scale(
+    lb: torch.Tensor, ub: torch.Tensor, rho_graph: float, domain_scale: float = 0.0
+) -> torch.Tensor:
+    """Magnitude scale ``S: [B, K]`` (float64) of each row's bound computation.
+
+    ``1 + |lb| + |ub|`` per row; the decrease row adds ``2 max|V|`` on the box (``-F`` is a
+    difference of V values, so its rounding error scales with V, not with ``-F``); the margin
+    rows add ``2 domain_scale`` (``x_{k+i} - lo`` is a difference of state-sized numbers).
+    """
+
+    def clean(t):
+        return torch.nan_to_num(t.double(), nan=0.0, posinf=0.0, neginf=0.0)
+
+    S = 1.0 + clean(lb).abs() + clean(ub).abs()
+    vmax = torch.maximum((clean(lb[:, -1]) + rho_graph).abs(), (clean(ub[:, -1]) + rho_graph).abs())
+    S[:, 0] = S[:, 0] + 2.0 * vmax
+    S[:, 1:-1] = S[:, 1:-1] + 2.0 * float(domain_scale)
+    S[:, -1] = S[:, -1] + abs(rho_graph)
+    return S
+
+
+def margins(
+    lb: torch.Tensor, scale: torch.Tensor, offset: float, tol: float, tau: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per box ``(dec, lvl, dec_raw, lvl_raw)`` (float64, ``[B]``).
+
+    ``dec_raw = min_s (lb_s + tol)`` over the decrease rows and ``lvl_raw = lb_{K-1} + offset``
+    (``offset = rho_g - rho``): >= 0 means that side holds on the box by the bounds as
+    computed. ``dec``/``lvl`` subtract the float margin ``tau * S`` row by row: >= 0 means
+    proven under the float rule.
+    """
+    lb64 = torch.nan_to_num(lb.double(), nan=-math.inf)
+    dec_rows = lb64[:, :-1] + tol
+    dec_raw = dec_rows.min(dim=1).values
+    dec = (dec_rows - tau * scale[:, :-1]).min(dim=1).values
+    lvl_raw = lb64[:, -1] + offset
+    lvl = lvl_raw - tau * scale[:, -1]
+    return dec, lvl, dec_raw, lvl_raw
+
+
+def split_scores(
+    lA: torch.Tensor | None,
+    lb: torch.Tensor,
+    ub: torch.Tensor,
+    y_centre: torch.Tensor,
+    lo: torch.Tensor,
+    up: torch.Tensor,
+    widths: torch.Tensor,
+    offset: float,
+    tol: float,
+    rule: str = "sensitivity",
+    floor: float = 0.05,
+) -> torch.Tensor:
+    """Split score per box and input dimension, ``[B, n]`` (higher: split first).
+
+    ``lA: [B, K, n]`` CROWN's lower linear bound of every row; ``lb, ub: [B, K]``;
+    ``y_centre: [B, K]`` the graph at the box centre.
+
+    Target clause: the level side is out when ``V(centre) < rho`` or ``ub(V) < rho``, the
+    decrease side when some row is below ``-tol`` at the centre or everywhere; otherwise the
+    side whose worst row has the smaller normalised gap ``share = gap / (ub - lb)``.
+
+    Score of dim i over the target's rows s (``r_s = ub_s - lb_s``, ``w`` the box widths,
+    ``wn = w / width(X)``)::
+
+        sum_s share_s * ( |lA_{s,i}| w_i / (2 r_s)  +  floor * wn_i / sum_j wn_j )
+
+    The first term is the slack of the linear bound that bisecting dim i removes (in units of
+    the row's range, so rows of different units compare); the second stands for the
+    relaxation error, which shrinks with the width of any dimension even where ``lA`` is 0.
+    ``rule="width"`` (or no ``lA``): relative width only.
+    """
+    w = (up - lo).double()
+    wn = w / widths.double().clamp(min=1e-30)
+    wshare = wn / wn.sum(dim=1, keepdim=True).clamp(min=1e-30)
+    if rule == "width" or lA is None:
+        return wshare
+    lb64, ub64 = lb.double(), ub.double()
+    yc = y_centre.double()
+    rng = torch.nan_to_num(ub64 - lb64, nan=math.inf, posinf=math.inf).clamp(min=1e-12)
+    gap_dec = (-(lb64[:, :-1] + tol)).clamp(min=0.0)  # [B, K-1]
+    share_dec = torch.nan_to_num(gap_dec / rng[:, :-1], nan=1.0).clamp(max=1.0)
+    gap_lvl = (-(lb64[:, -1] + offset)).clamp(min=0.0)
+    share_lvl = torch.nan_to_num(gap_lvl / rng[:, -1], nan=1.0).clamp(max=1.0)
+    lvl_ok = (yc[:, -1] + offset >= 0) & (ub64[:, -1] + offset >= 0)
+    dec_ok = ((yc[:, :-1] + tol) >= 0).all(dim=1) & ((ub64[:, :-1] + tol) >= 0).all(dim=1)
+    q_dec = share_dec.amax(dim=1)
+    use_lvl = lvl_ok & (~dec_ok | (share_lvl < q_dec))
+    lin = torch.nan_to_num(lA.double().abs(), nan=0.0, posinf=0.0) * w.unsqueeze(1)  # [B,K,n]
+    lin = lin / (2.0 * rng.unsqueeze(2))
+    per_row = lin + floor * wshare.unsqueeze(1)  # [B, K, n]
+    s_dec = (share_dec.unsqueeze(2) * per_row[:, :-1]).sum(dim=1)
+    s_lvl = share_lvl.unsqueeze(1) * per_row[:, -1]
+    s = torch.where(use_lvl.unsqueeze(1), s_lvl, s_dec)
+    smax = s.amax(dim=1, keepdim=True)
+    return torch.where(smax > 0, s, wshare)
+
+
+def split_boxes(
+    lo: torch.Tensor, up: torch.Tensor, score: torch.Tensor, d: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``d`` rounds of bisection: ``[B, n] -> [B * 2^d, n]`` (children of box b are rows
+    ``b 2^d .. (b+1) 2^d - 1``). Each round cuts every box at the midpoint of its best-scored
+    dimension and halves that dimension's score in both children."""
+    s = score.clone()
+    n = lo.shape[1]
+    for _ in range(int(d)):
+        dim = s.argmax(dim=1, keepdim=True)
+        mid = 0.5 * (lo.gather(1, dim) + up.gather(1, dim))
+        up_a = up.scatter(1, dim, mid)
+        lo_b = lo.scatter(1, dim, mid)
+        lo = torch.stack([lo, lo_b], dim=1).reshape(-1, n)
+        up = torch.stack([up_a, up], dim=1).reshape(-1, n)
+        s = s.scatter(1, dim, 0.5 * s.gather(1, dim)).repeat_interleave(2, dim=0)
+    return lo, up
+
+
+def presplit_region(
+    lo: torch.Tensor, up: torch.Tensor, target: int, widths: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cut the region boxes into about ``target`` boxes of similar volume (widest relative
+    dimension first)."""
+    total = float(torch.prod(up.double() - lo.double(), dim=1).sum())
+    if target <= lo.shape[0] or total <= 0:
+        return lo, up
+    cap = total / float(target)
+    for _ in range(64):
+        vol = torch.prod(up.double() - lo.double(), dim=1)
+        big = vol > cap
+        if not bool(big.any()) or lo.shape[0] >= 4 * target:
+            break
+        wl, wu = lo[big], up[big]
+        score = (wu - wl).double() / widths.double()
+        cl, cu = split_boxes(wl, wu, score, 1)
+        lo = torch.cat([lo[~big], cl])
+        up = torch.cat([up[~big], cu])
+    return lo, up
+
+
+# --------------------------------------------------------------------------------------
+# the state of a search
+# --------------------------------------------------------------------------------------
+class BaBState:
+    """Open boxes (float32 and float64 queues) and proven leaves, reusable across rho.
+
+    A leaf keeps its row bounds, so when the level moves (:meth:`reactivate`) the leaves the
+    new level no longer proves go back to the queue with what is known about them.
+    """
+
+    def __init__(self, n: int, K: int, work_dtype: torch.dtype, device: Any):
+        self.n, self.K = n, K
+        self.work_dtype = work_dtype
+        self.device = torch.device(device)
+        self.queues: dict[torch.dtype, Queue] = {work_dtype: Queue()}
+        if work_dtype != torch.float64:
+            self.queues[torch.float64] = Queue()
+        self.leaves: dict[torch.dtype, list[Boxes]] = {d: [] for d in self.queues}
+        self.region_volume = 0.0
+        self.stats: dict[str, Any] = {
+            "domains": 0,
+            "crown_domains": 0,
+            "fp64_domains": 0,
+            "iterations": 0,
+            "max_frontier": 0,
+            "attacks": 0,
+            "centre_candidates": 0,
+            "bound_s": 0.0,
+            "attack_s": 0.0,
+        }
+        self.rho: float | None = None
+
+    # -- construction -------------------------------------------------------------------
+    @classmethod
+    def initial(cls, graph: ConditionGraph, config: BaBConfig) -> BaBState:
+        dtype = getattr(torch, config.dtype)
+        st = cls(graph.n, graph.K, dtype, graph.device)
+        lows, ups = graph.region64()
+        st.region_volume = float(torch.prod(ups - lows, dim=1).sum())
+        lo, up = _outward(lows, ups, dtype)
+        widths = (graph.upper64 - graph.lower64).to(dtype)
+        lo, up = presplit_region(lo, up, int(config.presplit), widths)
+        B = lo.shape[0]
+        lb = torch.full((B, graph.K), -math.inf, dtype=dtype)
+        scale = torch.ones(B, graph.K, dtype=torch.float64)
+        st.queues[dtype].push(Boxes(lo, up, lb, scale).to(st.device))
+        return st
+
+    # -- accounting ---------------------------------------------------------------------
+    def open_count(self) -> int:
+        return sum(len(q) for q in self.queues.values())
+
+    def undecided_volume(self) -> float:
+        return sum(q.volume() for q in self.queues.values())
+
+    def proven_volume(self) -> float:
+        return sum(b.volume() for parts in self.leaves.values() for b in parts)
+
+    def leaf_count(self) -> int:
+        return sum(len(b) for parts in self.leaves.values() for b in parts)
+
+    def add_leaves(self, dtype: torch.dtype, boxes: Boxes) -> None:
+        if len(boxes) > 0:
+            self.leaves[dtype].append(boxes.strip())
+            # keep the list short
+            if len(self.leaves[dtype]) > 64:
+                self.leaves[dtype] = [Boxes.cat(self.leaves[dtype])]
+
+    # -- level changes ------------------------------------------------------------------
+    def reactivate(self, rho: float, rho_graph: float, tol: float, config: BaBConfig) -> int:
+        """Move leaves that level ``rho`` does not prove back to the queues; return how many.
+
+        Open boxes already proven by their inherited bounds at ``rho`` become leaves.
+        """
+        moved = 0
+        for dtype in list(self.queues):
+            tau = _tau(dtype, config)
+            if self.leaves[dtype]:
+                allb = Boxes.cat(self.leaves[dtype])
+                dec, lvl, _, _ = margins(allb.lb, allb.scale, rho_graph - rho, tol, tau)
+                ok = (dec >= 0) | (lvl >= 0)
+                self.leaves[dtype] = [allb.select(ok)] if bool(ok.any()) else []
+                back = allb.select(~ok)
+                moved += len(back)
+                self.queues[dtype].push(back)
+            q = self.queues[dtype]
+            if len(q) > 0:
+                allq = q.all()
+                dec, lvl, _, _ = margins(allq.lb, allq.scale, rho_graph - rho, tol, tau)
+                ok = (dec >= 0) | (lvl >= 0)
+                if bool(ok.any()):
+                    self.add_leaves(dtype, allq.select(ok))
+                    self.queues[dtype] = Queue([allq.select(~ok)])
+        self.rho = float(rho)
+        return moved
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        def dname(d):
+            return str(d).replace("torch.", "")
+
+        return {
+            "version": STATE_VERSION,
+            "n": self.n,
+            "K": self.K,
+            "work_dtype": dname(self.work_dtype),
+            "region_volume": self.region_volume,
+            "rho": self.rho,
+            "stats": dict(self.stats),
+            "queues": {dname(d): [c.state() for c in q.chunks] for d, q in self.queues.items()},
+            "leaves": {dname(d): [b.state() for b in parts] for d, parts in self.leaves.items()},
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: dict[str, Any], device: Any) -> BaBState:
+        work = getattr(torch, d["work_dtype"])
+        st = cls(int(d["n"]), int(d["K"]), work, device)
+        st.region_volume = float(d["region_volume"])
+        st.rho = d.get("rho")
+        st.stats.update(d.get("stats", {}))
+        for name, chunks in d["queues"].items():
+            dt = getattr(torch, name)
+            st.queues[dt] = Queue([Boxes.from_state(c, dt, device) for c in chunks])
+        for name, parts in d["leaves"].items():
+            dt = getattr(torch, name)
+            st.leaves[dt] = [Boxes.from_state(b, dt, device) for b in parts]
+        return st
+
+
+def _tau(dtype: torch.dtype, config: BaBConfig) -> float:
+    return float(config.fp64_margin if dtype == torch.float64 else config.fp32_margin)
+
+
+# --------------------------------------------------------------------------------------
+# the search
+# --------------------------------------------------------------------------------------
+@dataclass
+class _StepOut:
+    leaves: dict[torch.dtype, list[Boxes]] = field(default_factory=dict)
+    open: dict[torch.dtype, list[tuple[Boxes, torch.Tensor, torch.Tensor]]] = field(
+        default_factory=dict
+    )  # (boxes, scores, badness)
+    fresh: dict[torch.dtype, list[Boxes]] = field(default_factory=dict)  # pushed unsplit
+    counterexample: dict[str, Any] | None = None
+
+
+class BranchAndBound:
+    """Input-split BaB over a :class:`ConditionGraph` (see the module docstring).
+
+    ``problem`` supplies the float64 re-simulation of candidates and the PGD attack module.
+    """
+
+    def __init__(self, graph: ConditionGraph, config: BaBConfig | None = None):
+        self.graph = graph
+        self.problem = graph.problem
+        self.config = config or BaBConfig()
+        self.work_dtype = getattr(torch, self.config.dtype)
+        self.tol = float(self.problem.tolerance)
+        self.widths = (graph.upper64 - graph.lower64).to(graph.device)
+        self.domain_scale = float(torch.maximum(graph.lower64.abs(), graph.upper64.abs()).max())
+        self._attack_cond: dict[float, Any] = {}
+        self._attack_problem = None
+
+    # -- one level ----------------------------------------------------------------------
+    def run(
+        self,
+        rho: float,
+        state: BaBState | None = None,
+        *,
+        deadline: float | None = None,
+        progress: bool = True,
+        checkpoint: Callable[[BaBState], None] | None = None,
+        on_iteration: Callable[[BaBState], None] | None = None,
+        desc: str | None = None,
+    ) -> tuple[BaBResult, BaBState]:
+        """Decide eq:verifier_condition at level ``rho`` (``math.inf``: decrease side only).
+
+        ``state``: continue a previous search (its leaves are re-checked at ``rho``).
+        ``deadline``: ``time.perf_counter()`` value after which the status is ``unknown``.
+        ``checkpoint(state)`` is called every ``checkpoint_interval`` seconds between
+        iterations (and on KeyboardInterrupt, before re-raising); ``on_iteration(state)``
+        after every iteration (tests use it to interrupt).
+        """
+        cfg = self.config
+        g = self.graph
+        if state is None:
+            state = BaBState.initial(g, cfg)
+        offset = g.rho_graph - float(rho)
+        state.reactivate(float(rho), g.rho_graph, self.tol, cfg)
+        t_last_ckpt = time.perf_counter()
+        region = state.region_volume
+        bar = tqdm(
+            total=100.0,
+            disable=not progress,
+            desc=desc or f"BaB rho={rho:.6g}",
+            unit="%",
+            bar_format="{desc}: {percentage:5.1f}% proven |{bar}| [{elapsed}{postfix}]",
+            leave=False,
+        )
+        last_pct = 0.0
+        status, cex, reason = "verified", None, ""
+        try:
+            while state.open_count() > 0:
+                if deadline is not None and time.perf_counter() > deadline:
+                    status, reason = "unknown", "timeout"
+                    break
+                if state.open_count() > cfg.max_frontier:
+                    status, reason = "unknown", f"more than {cfg.max_frontier} open boxes"
+                    break
+                dtype = self._next_dtype(state)
+                batch = state.queues[dtype].pop(cfg.batch_size)
+                try:
+                    out = self._step(state, batch, dtype, float(rho), offset)
+                except BaseException:
+                    state.queues[dtype].push(batch)  # nothing of this iteration is lost
+                    raise
+                if out.counterexample is not None:
+                    state.queues[dtype].push(batch)
+                    status, cex = "falsified", out.counterexample
+                    reason = out.counterexample.get("reason", "")
+                    break
+                self._commit(state, out, offset)
+                state.stats["iterations"] += 1
+                state.stats["max_frontier"] = max(state.stats["max_frontier"], state.open_count())
+                pct = 100.0 * state.proven_volume() / region if region > 0 else 100.0
+                bar.update(max(pct - last_pct, 0.0))
+                last_pct = max(pct, last_pct)
+                bar.set_postfix_str(
+                    f"open {state.open_count()}, domains {state.stats['domains']}", refresh=False
+                )
+                if on_iteration is not None:
+                    on_iteration(state)
+                now = time.perf_counter()
+                if checkpoint is not None and now - t_last_ckpt >= cfg.checkpoint_interval:
+                    checkpoint(state)
+                    t_last_ckpt = time.perf_counter()
+        except KeyboardInterrupt:
+            if checkpoint is not None:
+                checkpoint(state)
+            raise
+        finally:
+            bar.close()
+        if status == "verified" and state.open_count() > 0:
+            status = "unknown"
+        res = BaBResult(
+            status=status,
+            rho=float(rho),
+            counterexample=cex,
+            proven_volume=state.proven_volume(),
+            undecided_volume=state.undecided_volume(),
+            region_volume=region,
+            stats=dict(state.stats),
+            reason=reason,
+        )
+        return res, state
+
+    def _next_dtype(self, state: BaBState) -> torch.dtype:
+        """The work precision while its queue has boxes; float64 boxes (near-margin leaves
+        re-bounded from scratch, and their subtrees) once a batch of them has gathered, or
+        when nothing else is left (few large calls instead of many small ones)."""
+        q64 = state.queues.get(torch.float64)
+        qw = state.queues[self.work_dtype]
+        if self.work_dtype == torch.float64 or q64 is None:
+            return self.work_dtype
+        if len(qw) == 0 or len(q64) >= self.config.fp64_batch:
+            return torch.float64 if len(q64) > 0 else self.work_dtype
+        return self.work_dtype
+
+    # -- bounding ------------------------------------------------------------------------
+    def _bound(self, dtype: torch.dtype, boxes: Boxes, method: str, want_A: bool):
+        gph = self.graph.graph(dtype)
+        ref = boxes.inter if self.config.parent_bounds else None
+        t0 = time.perf_counter()
+        res = gph.bound(
+            boxes.lo,
+            boxes.up,
+            method=method,
+            need_upper=False,
+            return_A=want_A and method != "ibp",
+            return_intermediate=self.config.parent_bounds and method != "ibp",
+            ref_bounds=ref,
+        )
+        self._bound_s += time.perf_counter() - t0
+        return res
+
+    def _combine(self, boxes: Boxes, lb_new: torch.Tensor, ub: torch.Tensor) -> None:
+        """``lb = max(lb, lb_new)`` row by row, with the scale of whichever produced it."""
+        S_new = row_scale(lb_new, ub, self.graph.rho_graph, self.domain_scale)
+        lb_new = torch.nan_to_num(lb_new, nan=-math.inf)
+        take = lb_new >= boxes.lb
+        boxes.lb = torch.where(take, lb_new, boxes.lb)
+        boxes.scale = torch.where(take, S_new, boxes.scale)
+
+    def _decide(self, boxes: Boxes, dtype: torch.dtype, offset: float):
+        tau = _tau(dtype, self.config)
+        dec, lvl, dec_raw, lvl_raw = margins(boxes.lb, boxes.scale, offset, self.tol, tau)
+        proven = (dec >= 0) | (lvl >= 0)
+        near = ~proven & ((dec_raw >= 0) | (lvl_raw >= 0))
+        return proven, near, torch.maximum(dec_raw, lvl_raw)
+
+    def _step(self, state: BaBState, batch: Boxes, dtype: torch.dtype, rho: float, offset: float):
+        cfg = self.config
+        self._bound_s = 0.0
+        out = _StepOut(
+            leaves={d: [] for d in state.queues},
+            open={d: [] for d in state.queues},
+            fresh={d: [] for d in state.queues},
+        )
+        B = len(batch)
+        state.stats["domains"] += B
+        if dtype == torch.float64 and self.work_dtype != torch.float64:
+            state.stats["fp64_domains"] += B
+        # IBP (intersected with the parent's intermediate bounds); float64 boxes sit near a
+        # margin, where IBP does not decide, so they go straight to CROWN (whose lb >= IBP's)
+        if dtype == torch.float64 and self.work_dtype != torch.float64 and cfg.method != "ibp":
+            ub = torch.full_like(batch.lb, math.inf)
+            proven = torch.zeros(B, dtype=torch.bool, device=batch.lo.device)
+            near = proven.clone()
+        else:
+            r = self._bound(dtype, batch, "ibp", False)
+            ub = r.ub
+            self._combine(batch, r.lb, r.ub)
+            proven, near, _ = self._decide(batch, dtype, offset)
+        open_boxes, open_ub, lA = batch, ub, None
+        if cfg.method != "ibp":
+            todo = ~proven
+            if bool(todo.any()):
+                idx = todo.nonzero().reshape(-1)
+                sub = batch.select(idx)
+                r2 = self._bound(dtype, sub, cfg.method, True)
+                state.stats["crown_domains"] += len(sub)
+                sub_ub = torch.minimum(ub[idx], r2.ub)
+                self._combine(sub, r2.lb, sub_ub)
+                sub.inter = r2.intermediate if cfg.parent_bounds else None
+                p2, n2, _ = self._decide(sub, dtype, offset)
+                done = batch.select(proven.nonzero().reshape(-1))
+                if len(done) > 0:
+                    out.leaves[dtype].append(done)
+                near_b = sub.select(n2.nonzero().reshape(-1))
+                keep = ~p2 & ~n2
+                if bool(p2.any()):
+                    out.leaves[dtype].append(sub.select(p2.nonzero().reshape(-1)))
+                kidx = keep.nonzero().reshape(-1)
+                open_boxes = sub.select(kidx)
+                open_ub = sub_ub[kidx]
+                lA = r2.lA[kidx] if r2.lA is not None else None
+            else:
+                out.leaves[dtype].append(batch)
+                near_b = batch.select(torch.zeros(0, dtype=torch.long, device=batch.lo.device))
+                open_boxes = near_b
+                open_ub = ub[:0]
+        else:
+            out.leaves[dtype].append(batch.select(proven.nonzero().reshape(-1)))
+            near_b = batch.select(near.nonzero().reshape(-1))
+            keep = ~proven & ~near
+            kidx = keep.nonzero().reshape(-1)
+            open_boxes = batch.select(kidx)
+            open_ub = ub[kidx]
+        state.stats["bound_s"] += self._bound_s
+        # near-margin leaves: float32 -> float64 from scratch
+        if len(near_b) > 0:
+            if dtype == torch.float64:  # cannot happen with a float64 rule of its own; keep open
+                open_boxes = Boxes.cat([open_boxes, near_b])
+                open_ub = torch.cat([open_ub, torch.full_like(near_b.lb, math.inf)])
+                lA = None
+            else:  # re-bound from scratch in float64 (batched through the float64 queue)
+                d64 = torch.float64
+                out.fresh[d64].append(
+                    Boxes(
+                        near_b.lo.to(d64),
+                        near_b.up.to(d64),
+                        torch.full(near_b.lb.shape, -math.inf, dtype=d64, device=near_b.lo.device),
+                        torch.ones_like(near_b.scale),
+                    )
+                )
+        if len(open_boxes) == 0:
+            return out
+        # falsification at the centres (free: one forward pass)
+        centre = 0.5 * (open_boxes.lo + open_boxes.up)
+        with torch.no_grad():
+            yc = self.graph.graph(dtype).forward(centre)
+        cex = self._check_points(state, centre, yc, rho, offset)
+        if cex is not None:
+            out.counterexample = cex
+            return out
+        score = split_scores(
+            lA,
+            open_boxes.lb,
+            open_ub,
+            yc,
+            open_boxes.lo,
+            open_boxes.up,
+            self.widths.to(open_boxes.lo.dtype),
+            offset,
+            self.tol,
+            "width" if cfg.split == "width" else "sensitivity",
+        )
+        _, _, dec_raw, lvl_raw = margins(open_boxes.lb, open_boxes.scale, offset, self.tol, 0.0)
+        badness = -torch.maximum(dec_raw, lvl_raw)
+        out.open[dtype].append((open_boxes, score, badness))
+        # PGD on the worst open boxes
+        it = state.stats["iterations"]
+        if cfg.attack_interval > 0 and it % cfg.attack_interval == 0:
+            cex = self._attack(state, open_boxes, badness, rho)
+            if cex is not None:
+                out.counterexample = cex
+        return out
+
+    def _commit(self, state: BaBState, out: _StepOut, offset: float) -> None:
+        for dt, parts in out.leaves.items():
+            for b in parts:
+                state.add_leaves(dt, b)
+        for dt, parts in out.fresh.items():
+            for b in parts:
+                state.queues[dt].push(b)
+        total_open = state.open_count() + sum(
+            len(b) for parts in out.open.values() for b, _, _ in parts
+        )
+        cfg = self.config
+        d = 1
+        if total_open > 0:
+            d = (
+                int(math.floor(math.log2(max(cfg.min_frontier, 2) / total_open)))
+                if (total_open < cfg.min_frontier)
+                else 1
+            )
+            d = max(1, min(d, cfg.max_split_dims))
+        for dt, parts in out.open.items():
+            for b, score, _ in parts:
+                clo, cup = split_boxes(b.lo, b.up, score, d)
+                r = 2**d
+                inter = b.inter.repeat_interleave(r) if b.inter is not None else None
+                child = Boxes(
+                    clo,
+                    cup,
+                    b.lb.repeat_interleave(r, dim=0),
+                    b.scale.repeat_interleave(r, dim=0),
+                    inter,
+                )
+                state.queues[dt].push(child)
+
+    # -- falsification -------------------------------------------------------------------
+    def _check_points(
+        self, state: BaBState, x: torch.Tensor, y: torch.Tensor, rho: float, offset: float
+    ) -> dict[str, Any] | None:
+        """Candidates among points ``x`` whose graph outputs ``y`` violate the condition;
+        the worst float64-confirmed one, or None."""
+        from lyapverify.unroll import violation
+
+        yy = y.double().clone()
+        yy[:, -1] = yy[:, -1] + offset
+        v = violation(yy, self.tol)
+        cand = (v > 0).nonzero().reshape(-1)
+        if cand.numel() == 0:
+            return None
+        state.stats["centre_candidates"] += int(cand.numel())
+        order = torch.argsort(v[cand], descending=True)[:256]
+        return self._confirm(x[cand[order]], rho, "box centre")
+
+    def _confirm(self, x: torch.Tensor, rho: float, how: str) -> dict[str, Any] | None:
+        from lyapverify.attack import recheck_by_simulation
+
+        rc = recheck_by_simulation(self.problem, x.detach(), rho=rho, tol=self.tol)
+        first = rc.first()
+        if first is not None:
+            first["found_by"] = how
+            first["rho"] = float(rho)
+        return first
+
+    def _attack(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
+        from lyapverify.attack import attack_boxes
+
+        cfg = self.config
+        t0 = time.perf_counter()
+        k = min(int(cfg.attack_boxes), len(boxes))
+        if k == 0:
+            return None
+        idx = torch.argsort(badness, descending=True)[:k]
+        cond = self._condition(rho)
+        dt = cond.lower.dtype
+        x, v = attack_boxes(
+            cond,
+            boxes.lo[idx].to(dt),
+            boxes.up[idx].to(dt),
+            steps=cfg.attack_steps,
+            restarts=cfg.attack_restarts,
+            tol=self.tol,
+            seed=cfg.seed + state.stats["iterations"],
+        )
+        state.stats["attacks"] += 1
+        cex = None
+        if bool((v > 0).any()):
+            cex = self._confirm(x[v > 0], rho, "PGD in a box")
+        state.stats["attack_s"] += time.perf_counter() - t0
+        return cex
+
+    def _condition(self, rho: float):
+        key = float(rho)
+        if key not in self._attack_cond:
+            if self._attack_problem is None:
+                self._attack_problem = self.problem.to(device=self.graph.device)
+            self._attack_cond = {key: self._attack_problem.condition_module(key).eval()}
+        return self._attack_cond[key]
+
+
+def region_sample_check(
+    problem: Any, rho: float, n: int = 100_000, seed: int = 0
+) -> dict[str, Any]:
+    """Sampled sanity check of a verdict: violations of eq:verifier_condition at ``n``
+    uniform float64 points of X minus the origin box (plain simulation)."""
+    from lyapverify.attack import recheck_by_simulation, sample_region
+
+    p64 = problem.to(device="cpu", dtype=torch.float64)
+    g = torch.Generator().manual_seed(int(seed))
+    x = sample_region(int(n), p64.lower, p64.upper, p64.origin_box, p64.x_eq, g)
+    rc = recheck_by_simulation(problem, x, rho=rho)
+    k = int(rc.confirmed.sum())
+    return {
+        "samples": int(n),
+        "violations": k,
+        "max_violation": float(rc.violation.max()) if n > 0 else None,
+        "first": rc.first() if k > 0 else None,
+    }
+
+
+def as_numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()

@@ -1,0 +1,694 @@
+"""The ``verify`` task: prove eq:verifier_condition by branch-and-bound and report the ROA.
+
+``lyapverify run spec.yaml`` calls :func:`run`; the library entry point is :func:`verify`,
+which returns a :class:`VerifyResult` whose fields are the JSON report's keys.
+
+Steps: build the problem from the spec (:func:`lyapverify.problem.problem_from_spec`);
+export the unrolled condition to ONNX and check it (:class:`lyapverify.bab.ConditionGraph`);
+PGD before the search; input-split BaB (:class:`lyapverify.bab.BranchAndBound`); for
+``rho: auto`` a bisection between a proven and a falsified level, reusing the search tree
+across levels; the Monte Carlo volume of {V <= rho} (:func:`lyapverify.roa.roa_volume`);
+a sampled float64 re-check of the verdict; for 2-D systems a PNG of the certified set.
+
+Checkpoints: every ``verifier.checkpoint_interval`` seconds the open boxes, proven leaves
+and the rho search are written (atomically) to ``<json or artifact dir>/<stem>.<spec
+hash>.ckpt``; ``--resume`` continues from it and refuses, in one line, a checkpoint written
+for another spec or another exported graph. A finished (verified / falsified) run removes
+its checkpoint; an ``unknown`` run keeps it, so ``--resume --timeout LONGER`` goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from lyapverify.errors import UserError
+
+CKPT_VERSION = 1
+
+
+@dataclass
+class VerifyResult:
+    """The verify report (the JSON keys of DESIGN.md plus details); ``report()`` -> dict."""
+
+    status: str
+    rho: float | None
+    condition: dict[str, Any]
+    roa: dict[str, Any] | None
+    bab: dict[str, Any]
+    timing: dict[str, float]
+    counterexample: dict[str, Any] | None
+    proven: str = ""
+    precision: dict[str, Any] = field(default_factory=dict)
+    rho_search: dict[str, Any] | None = None
+    falsifier: dict[str, Any] = field(default_factory=dict)
+    sampled_check: dict[str, Any] | None = None
+    export: dict[str, Any] = field(default_factory=dict)
+    problem: dict[str, Any] = field(default_factory=dict)
+    artifacts: dict[str, str] = field(default_factory=dict)
+    resumed: dict[str, Any] | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def report(self) -> dict[str, Any]:
+        from lyapverify.report import jsonable
+
+        return jsonable(dataclasses.asdict(self))
+
+
+# --------------------------------------------------------------------------------------
+# entry points
+# --------------------------------------------------------------------------------------
+def run(spec: Any, ctx: Any):
+    """Runner of task ``verify`` (``lyapverify.tasks``): ``(VerifySpec, RunContext) -> TaskResult``."""
+    from lyapverify.tasks import TaskResult
+
+    seed = spec.seed if ctx.seed is None else int(ctx.seed)
+    torch.set_num_threads(int(spec.verifier.threads))
+    ckpt = checkpoint_path(ctx, spec_hash(spec))
+    res = _verify_spec(
+        spec,
+        device=ctx.device,
+        timeout=ctx.timeout,
+        seed=seed,
+        progress=ctx.progress,
+        artifact_dir=ctx.artifact_dir(),
+        checkpoint=ckpt,
+        resume=bool(ctx.resume),
+    )
+    return TaskResult(report=res.report(), table=format_result(res), extra={"result": res})
+
+
+def verify(target: Any, **overrides: Any) -> VerifyResult:
+    """Verify a spec file (path), a validated ``VerifySpec`` or a ``VerificationProblem``.
+
+    Overrides: ``rho`` (number or "auto"), ``timeout``, ``device``, ``seed``, ``progress``
+    (default False), ``artifact_dir``, ``checkpoint`` (path) and ``resume``, ``roa_samples``,
+    ``roa_trials``, ``plot``, and any ``verifier:`` setting (``method``, ``batch_size``, ...).
+    """
+    from lyapverify.spec.verify import RoaSpec, VerifierSpec
+
+    kw = dict(overrides)
+    run_kw = {
+        k: kw.pop(k)
+        for k in ("timeout", "device", "seed", "progress", "artifact_dir", "checkpoint", "resume")
+        if k in kw
+    }
+    run_kw.setdefault("progress", False)
+    roa_kw = {}
+    for k_in, k_out in (("roa_samples", "samples"), ("roa_trials", "trials"), ("plot", "plot")):
+        if k_in in kw:
+            roa_kw[k_out] = kw.pop(k_in)
+    rho = kw.pop("rho", None)
+    if isinstance(target, (str, Path)):
+        from lyapverify.spec import load_spec
+
+        loaded = load_spec(target)
+        if loaded.task != "verify":
+            raise UserError(f"expected a verify spec, got task {loaded.task!r}", where=str(target))
+        target = loaded.model
+    from lyapverify.problem import VerificationProblem
+
+    if isinstance(target, VerificationProblem):
+        vspec = VerifierSpec(**kw)
+        roa = RoaSpec(**roa_kw)
+        r = target.rho if rho is None else (None if rho == "auto" else float(rho))
+        if r is not None and not (math.isfinite(r) and r > 0):
+            raise UserError(f"rho: must be positive or 'auto', got {r}")
+        run_kw.setdefault("seed", 0)
+        return _verify_problem(target, vspec, roa, r, **run_kw)
+    spec = target
+    updates: dict[str, Any] = {}
+    if kw:
+        updates["verifier"] = spec.verifier.model_copy(update=kw)
+    if roa_kw:
+        updates["roa"] = spec.roa.model_copy(update=roa_kw)
+    if rho is not None:
+        updates["rho"] = rho if rho == "auto" else float(rho)
+    if updates:
+        spec = spec.model_copy(update=updates)
+    return _verify_spec(spec, **run_kw)
+
+
+def _verify_spec(spec: Any, **kw: Any) -> VerifyResult:
+    from lyapverify.problem import problem_from_spec
+
+    problem = problem_from_spec(spec)
+    domain = None
+    if spec.domain is not None:
+        domain = (spec.domain.lower, spec.domain.upper)
+    kw.setdefault("seed", spec.seed)
+    return _verify_problem(
+        problem, spec.verifier, spec.roa, spec.rho_value, exact_domain=domain, **kw
+    )
+
+
+# --------------------------------------------------------------------------------------
+# checkpoints
+# --------------------------------------------------------------------------------------
+def spec_hash(spec: Any) -> str:
+    """SHA-256 of the validated spec without settings that do not change the proof."""
+    data = spec.model_dump(mode="json")
+    data.pop("roa", None)
+    ver = dict(data.get("verifier") or {})
+    for k in ("timeout", "checkpoint_interval", "threads", "sample_check"):
+        ver.pop(k, None)
+    data["verifier"] = ver
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def checkpoint_path(ctx: Any, digest: str) -> Path:
+    """``<dir>/<stem>.<hash12>.ckpt``: beside ``--json`` when given, else in the artifact dir."""
+    if ctx.json_out is not None:
+        d, stem = Path(ctx.json_out).parent, Path(ctx.json_out).name
+    else:
+        d, stem = ctx.artifact_dir(), "verify"
+    return d / f"{stem}.{digest[:12]}.ckpt"
+
+
+def _write_atomic(obj: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _load_checkpoint(path: Path, graph_sha: str) -> dict[str, Any] | None:
+    """The checkpoint at ``path`` (None if there is none); one-line UserError if it belongs to
+    another spec or graph."""
+    if not path.is_file():
+        stem = path.name.rsplit(".", 2)[0]
+        others = sorted(p for p in path.parent.glob(f"{stem}.*.ckpt") if p != path)
+        if others:
+            raise UserError(
+                f"--resume: checkpoint {others[0]} was written for a different spec "
+                "(its hash differs); rerun without --resume"
+            )
+        return None
+    try:
+        ck = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - a damaged file is the user's to delete
+        raise UserError(f"--resume: cannot read checkpoint {path}: {type(err).__name__}") from None
+    if not isinstance(ck, dict) or ck.get("version") != CKPT_VERSION:
+        raise UserError(
+            f"--resume: checkpoint {path} has an unknown format; rerun without --resume"
+        )
+    if ck.get("graph_sha256") != graph_sha:
+        raise UserError(
+            f"--resume: checkpoint {path} was written for a different exported graph "
+            "(the models changed); rerun without --resume"
+        )
+    return ck
+
+
+# --------------------------------------------------------------------------------------
+# the job
+# --------------------------------------------------------------------------------------
+def _verify_problem(
+    problem: Any,
+    vspec: Any,
+    roa_spec: Any,
+    rho: float | None,
+    *,
+    device: str = "cpu",
+    timeout: float | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    artifact_dir: str | Path | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    exact_domain: tuple[Any, Any] | None = None,
+) -> VerifyResult:
+    from lyapverify.bab import BaBConfig, BaBState, BranchAndBound, ConditionGraph
+
+    t_start = time.perf_counter()
+    timing: dict[str, float] = {}
+    timeout = float(vspec.timeout if timeout is None else timeout)
+    if not timeout > 0:
+        raise UserError(f"--timeout: must be positive, got {timeout}")
+    deadline = t_start + timeout
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available on this machine")
+    art = Path(artifact_dir) if artifact_dir is not None else None
+    notes = list(problem.notes)
+
+    # -- the graph that is proven ---------------------------------------------------------
+    t0 = time.perf_counter()
+    rho_graph = float(rho) if rho is not None else 0.0
+    onnx_path = art / "condition.onnx" if art is not None else None
+    graph = ConditionGraph(
+        problem, rho_graph, device=dev, path=onnx_path, seed=seed, domain=exact_domain
+    )
+    timing["export_s"] = time.perf_counter() - t0
+    cfg = BaBConfig.from_spec(vspec, seed=seed)
+    bab = BranchAndBound(graph, cfg)
+    pdev = problem.to(device=dev) if dev.type != "cpu" else problem
+
+    # -- resume ------------------------------------------------------------------------
+    ckpt_path = Path(checkpoint) if checkpoint is not None else None
+    ck = _load_checkpoint(ckpt_path, graph.sha256) if (resume and ckpt_path) else None
+    resumed = None
+    state: BaBState | None = None
+    search: dict[str, Any] = {}
+    if ck is not None:
+        state = BaBState.from_state_dict(ck["bab_state"], dev)
+        search = dict(ck.get("search") or {})
+        resumed = {
+            "checkpoint": str(ckpt_path),
+            "proven_volume": state.proven_volume(),
+            "undecided_volume": state.undecided_volume(),
+            "iterations": state.stats.get("iterations", 0),
+        }
+    elif resume:
+        notes.append("--resume: no checkpoint found, started from scratch")
+    elif ckpt_path is not None:  # a fresh run replaces earlier checkpoints of this output
+        stem = ckpt_path.name.rsplit(".", 2)[0]
+        for old in ckpt_path.parent.glob(f"{stem}.*.ckpt"):
+            old.unlink()
+
+    def save(st: BaBState) -> None:
+        if ckpt_path is None:
+            return
+        _write_atomic(
+            {
+                "version": CKPT_VERSION,
+                "graph_sha256": graph.sha256,
+                "rho_graph": rho_graph,
+                "search": search,
+                "bab_state": st.state_dict(),
+            },
+            ckpt_path,
+        )
+
+    # -- falsifier before the search, then BaB ------------------------------------------------
+    pgd_kw = {"n_starts": int(vspec.pgd_starts), "steps": int(vspec.pgd_steps)}
+    falsifier: dict[str, Any] = {}
+    rho_search = None
+    cex = None
+    t_bab = 0.0
+    if rho is not None:
+        t0 = time.perf_counter()
+        cex, falsifier = _pgd(problem, pdev, rho, seed, pgd_kw)
+        timing["pgd_s"] = time.perf_counter() - t0
+        if cex is not None:
+            status, final_rho, bres = "falsified", rho, None
+            state = state or BaBState.initial(graph, cfg)
+        else:
+            t0 = time.perf_counter()
+            bres, state = bab.run(
+                rho,
+                state,
+                deadline=deadline,
+                progress=progress,
+                checkpoint=save,
+                desc=f"verify rho={rho:.6g}",
+            )
+            t_bab = time.perf_counter() - t0
+            status, final_rho, cex = bres.status, rho, bres.counterexample
+    else:
+        status, final_rho, cex, bres, state, rho_search, falsifier, tt = _search_rho(
+            problem,
+            pdev,
+            graph,
+            bab,
+            cfg,
+            state,
+            search,
+            deadline,
+            progress,
+            save,
+            seed,
+            pgd_kw,
+            float(vspec.rho_rtol),
+        )
+        timing["pgd_s"] = tt["pgd_s"]
+        t_bab = tt["bab_s"]
+    timing["bab_s"] = t_bab
+    timing["verify_s"] = time.perf_counter() - t_start
+
+    # -- sampled re-check of the verdict ------------------------------------------------------
+    sampled = None
+    if status == "verified" and int(vspec.sample_check) > 0:
+        from lyapverify.bab import region_sample_check
+
+        t0 = time.perf_counter()
+        sampled = region_sample_check(problem, final_rho, int(vspec.sample_check), seed)
+        timing["sample_check_s"] = time.perf_counter() - t0
+        if sampled["violations"] > 0:  # the float64 simulation disagrees: never say verified
+            status, cex = "falsified", sampled["first"]
+            cex["found_by"] = "sampled re-check after the proof"
+            notes.append(
+                "BaB proved the float32 graph but float64 simulation found a violation; "
+                "reported falsified"
+            )
+
+    # -- region of attraction ------------------------------------------------------------
+    roa = None
+    artifacts: dict[str, str] = {}
+    if onnx_path is not None:
+        artifacts["condition_onnx"] = str(onnx_path)
+    if status == "verified":
+        from lyapverify.roa import roa_volume
+
+        t0 = time.perf_counter()
+        roa = roa_volume(
+            pdev.lyapunov,
+            problem.lower,
+            problem.upper,
+            float(final_rho),
+            samples=int(roa_spec.samples),
+            trials=int(roa_spec.trials),
+            seed=seed,
+            device=dev,
+            progress=progress,
+        )
+        roa["set"] = f"{{x in X : V(x) <= {final_rho:.6g}}}"
+        timing["roa_s"] = time.perf_counter() - t0
+        if roa_spec.plot and problem.n == 2 and art is not None:
+            from lyapverify.roa import plot_certified_set
+
+            t0 = time.perf_counter()
+            png = plot_certified_set(
+                problem.lyapunov,
+                problem.lower,
+                problem.upper,
+                float(final_rho),
+                art / "certified_set.png",
+                closed_loop=problem.closed_loop(),
+                trajectories=int(roa_spec.trajectories),
+                origin_box=float(problem.origin_box),
+                state_names=problem.state_names(),
+                seed=seed,
+            )
+            artifacts["certified_set_png"] = str(png)
+            timing["plot_s"] = time.perf_counter() - t0
+
+    # -- checkpoint housekeeping ----------------------------------------------------------
+    if ckpt_path is not None:
+        if status in ("verified", "falsified"):
+            if ckpt_path.exists():
+                ckpt_path.unlink()
+        else:
+            save(state)
+            artifacts["checkpoint"] = str(ckpt_path)
+
+    src = bres.stats if bres is not None else (state.stats if state is not None else {})
+    bab_report = {
+        "domains": int(src.get("domains", 0)),
+        "iterations": int(src.get("iterations", 0)),
+        "proven_volume": bres.proven_volume if bres is not None else 0.0,
+        "undecided_volume": bres.undecided_volume if bres is not None else None,
+        "region_volume": state.region_volume if state is not None else None,
+        "method": cfg.method,
+        "batch_size": cfg.batch_size,
+        "reason": bres.reason if bres is not None else ("PGD counterexample" if cex else ""),
+    }
+    for k in ("crown_domains", "fp64_domains", "max_frontier", "attacks", "bound_s", "attack_s"):
+        if k in src:
+            bab_report[k] = src[k]
+    if state is not None:
+        bab_report["open_boxes"] = state.open_count()
+        bab_report["leaves"] = state.leaf_count()
+    condition = {
+        "M": problem.M,
+        "sigma": list(problem.sigma),
+        "alpha": problem.alpha,
+        "origin_box": problem.origin_box,
+        "tolerance": problem.tolerance,
+    }
+    precision = {
+        "bounds": cfg.dtype,
+        "float64_recheck": cfg.dtype == "float32",
+        "fp32_margin": cfg.fp32_margin,
+        "fp64_margin": cfg.fp64_margin,
+        "counterexamples": "float64 plain simulation",
+        "graph_weights": "float32 (the exported ONNX)",
+    }
+    timing["verify_total_s"] = time.perf_counter() - t_start
+    return VerifyResult(
+        status=status,
+        rho=final_rho,
+        condition=condition,
+        roa=roa,
+        bab=bab_report,
+        timing=timing,
+        counterexample=cex,
+        proven=_statement(problem, status, final_rho, cfg),
+        precision=precision,
+        rho_search=rho_search,
+        falsifier=falsifier,
+        sampled_check=sampled,
+        export={
+            "onnx": str(onnx_path) if onnx_path else None,
+            "sha256": graph.sha256,
+            "outputs": graph.K,
+            "check": graph.check,
+        },
+        problem=problem.describe(),
+        artifacts=artifacts,
+        resumed=resumed,
+        notes=notes,
+    )
+
+
+def _pgd(problem, pdev, rho, seed, pgd_kw):
+    """PGD before the search: the worst float64-confirmed counterexample, or None."""
+    from lyapverify.attack import find_counterexamples, recheck_by_simulation
+
+    ce = find_counterexamples(pdev, rho=rho, seed=seed, **pgd_kw)
+    info = {
+        "starts": ce.n_starts,
+        "steps": ce.steps,
+        "best_violation": ce.best_violation,
+        "candidates": len(ce),
+        "seconds": ce.seconds,
+    }
+    if len(ce) == 0:
+        return None, info
+    rc = recheck_by_simulation(problem, ce.x[:256], rho=rho)
+    first = rc.first()
+    if first is not None:
+        first["found_by"] = "PGD before the search"
+        first["rho"] = float(rho)
+    info["confirmed"] = int(rc.confirmed.sum())
+    return first, info
+
+
+def _level_range(graph, cfg) -> tuple[float, float]:
+    """``(min, max)`` of V over X minus the origin box, by bounds on the presplit region."""
+    from lyapverify.bab import BaBState
+
+    st = BaBState.initial(graph, cfg)
+    boxes = st.queues[st.work_dtype].all()
+    g = graph.graph(st.work_dtype)
+    r = g.bound(
+        boxes.lo,
+        boxes.up,
+        method="crown",
+        need_upper=True,
+        C=torch.eye(graph.K, dtype=st.work_dtype)[-1:],
+    )
+    lo = float(r.lb.min()) + graph.rho_graph
+    hi = float(r.ub.max()) + graph.rho_graph
+    return lo, hi
+
+
+def _search_rho(
+    problem, pdev, graph, bab, cfg, state, search, deadline, progress, save, seed, pgd_kw, rtol
+):
+    """rho: auto. Bisection between a proven and a falsified level, one search tree."""
+    from lyapverify.attack import falsified_level
+    from lyapverify.bab import BaBState
+
+    tt = {"pgd_s": 0.0, "bab_s": 0.0}
+    if state is None:
+        state = BaBState.initial(graph, cfg)
+    if "v_min" not in search:
+        search["v_min"], search["v_max"] = _level_range(graph, cfg)
+    if "falsified_level" not in search:
+        t0 = time.perf_counter()
+        ls = falsified_level(pdev, rtol=rtol, max_rounds=10, **pgd_kw)
+        tt["pgd_s"] = time.perf_counter() - t0
+        search["falsified_level"] = {
+            "falsified": ls.falsified,
+            "clean": ls.clean,
+            "probes": [list(p) for p in ls.probes],
+        }
+        search["witness"] = ls.witness
+        search["lo"] = search["v_min"]
+        search["hi_falsified"] = ls.falsified
+        search["hi_unknown"] = None
+        search["probes"] = []
+        hi = ls.falsified
+        if hi is None:
+            search["current"] = search["v_max"]
+        else:
+            search["current"] = max(search["v_min"], hi * (1.0 - 0.5 * rtol))
+    cex_best = search.get("witness")
+    bres = best = None
+    while True:
+        rho = float(search["current"])
+        t0 = time.perf_counter()
+        bres, state = bab.run(
+            rho,
+            state,
+            deadline=deadline,
+            progress=progress,
+            checkpoint=save,
+            desc=f"rho={rho:.6g}",
+        )
+        tt["bab_s"] += time.perf_counter() - t0
+        search["probes"].append({"rho": rho, "status": bres.status})
+        if bres.status == "verified":
+            if rho >= search["lo"]:
+                search["lo"], best = rho, bres
+        elif bres.status == "falsified":
+            v = float(bres.counterexample.get("V", rho))
+            if search["hi_falsified"] is None or v < search["hi_falsified"]:
+                search["hi_falsified"] = v
+                cex_best = bres.counterexample
+                search["witness"] = cex_best
+        else:
+            search["hi_unknown"] = rho
+            break  # out of time (or frontier): keep the best proven level
+        lo = search["lo"]
+        uppers = [h for h in (search["hi_falsified"], search["hi_unknown"]) if h is not None]
+        if not uppers:
+            break  # verified at the top level: all of X
+        hi = min(uppers)
+        if hi - lo <= rtol * hi or time.perf_counter() > deadline:
+            break
+        search["current"] = 0.5 * (lo + hi)
+    lo = search["lo"]
+    nontrivial = lo > search["v_min"] * (1.0 + 1e-9)
+    if nontrivial:
+        status, final_rho, cex = "verified", lo, None
+        bres = best if best is not None else bres  # the complete search at the proven level
+    elif search["hi_falsified"] is not None and (
+        search["hi_falsified"] <= search["v_min"] * (1.0 + rtol) or search["hi_unknown"] is None
+    ):
+        status, final_rho, cex = "falsified", None, cex_best
+    else:
+        status, final_rho, cex = "unknown", None, None
+    rho_search = {
+        "method": "bisection between a proven and a falsified level (one search tree)",
+        "proven": lo if nontrivial else None,
+        "falsified": search["hi_falsified"],
+        "not_proven": search["hi_unknown"],
+        "bracket": [
+            lo,
+            min(
+                h for h in (search["hi_falsified"], search["hi_unknown"], math.inf) if h is not None
+            ),
+        ],
+        "rtol": rtol,
+        "trivial_level": search["v_min"],
+        "top_level": search["v_max"],
+        "probes": search["probes"],
+        "pgd_levels": search["falsified_level"],
+    }
+    falsifier = {"falsified_level": search["falsified_level"], "witness": search.get("witness")}
+    return status, final_rho, cex, bres, state, rho_search, falsifier, tt
+
+
+# --------------------------------------------------------------------------------------
+# what was proven, and the terminal table
+# --------------------------------------------------------------------------------------
+def _statement(problem: Any, status: str, rho: float | None, cfg: Any) -> str:
+    lo = [round(float(v), 12) for v in problem.lower.tolist()]
+    up = [round(float(v), 12) for v in problem.upper.tolist()]
+    h = float(problem.origin_box)
+    region = f"x in [{lo}, {up}]" + (f" with max_i |x_i - x*_i| >= {h:g}" if h > 0 else "")
+    cond = (
+        f"V(x) >= {rho:.9g}, or (-F(x) >= {-problem.tolerance if problem.tolerance else 0:g} "
+        f"and x_{{k+1..k+{problem.M}}} in X{f' +- {problem.tolerance:g}' if problem.tolerance else ''})"
+        if rho is not None
+        else "eq:verifier_condition"
+    )
+    prec = (
+        "bounds in float32, leaves with a small margin re-bounded in float64"
+        if cfg.dtype == "float32"
+        else "bounds in float64"
+    )
+    if status == "verified":
+        return (
+            f"for every {region}: {cond} (eq:verifier_condition, M={problem.M}, "
+            f"sigma={list(problem.sigma)}, alpha={problem.alpha:g}); proven for the exported graph "
+            f"condition.onnx (float32 weights, real arithmetic); {prec}"
+            + (
+                f"; the open box max_i |x_i - x*_i| < {h:g} is excluded, not proven"
+                if h > 0
+                else ""
+            )
+        )
+    if status == "falsified":
+        return f"eq:verifier_condition fails at a float64-confirmed point of {region}"
+    return f"undecided: part of {region} is neither proven nor falsified"
+
+
+def format_result(res: VerifyResult) -> str:
+    from lyapverify.report import format_table
+
+    c = res.condition
+    rows = [
+        ["status", res.status],
+        ["rho", res.rho],
+        ["condition", f"M={c['M']}, sigma={c['sigma']}, alpha={c['alpha']:g}"],
+        ["origin box (excluded)", f"max|x - x*| < {c['origin_box']:g}"],
+        ["tolerance", f"{c['tolerance']:g}"],
+    ]
+    b = res.bab
+    if b.get("region_volume"):
+        frac = b["proven_volume"] / b["region_volume"] if b["region_volume"] else None
+        rows.append(
+            [
+                "proven volume",
+                f"{b['proven_volume']:.6g} of {b['region_volume']:.6g}"
+                + (f" ({100 * frac:.2f}%)" if frac is not None else ""),
+            ]
+        )
+    if b.get("undecided_volume"):
+        rows.append(["undecided volume", f"{b['undecided_volume']:.6g}"])
+    rows.append(["BaB", f"{b['domains']} domains, {b['iterations']} iterations, {b['method']}"])
+    if res.rho_search:
+        rs = res.rho_search
+        rows.append(["rho bracket", f"[{rs['bracket'][0]:.6g}, {rs['bracket'][1]:.6g}]"])
+    if res.roa:
+        r = res.roa
+        rows.append(
+            [
+                "ROA volume",
+                f"{r['volume']:.6g} +- {r['std']:.3g} "
+                f"({100 * r['fraction']:.2f}% of X, {r['trials']} x {r['samples']} samples)",
+            ]
+        )
+    if res.counterexample:
+        ce = res.counterexample
+        rows.append(["counterexample", f"x = {[round(v, 6) for v in ce['x']]}"])
+        rows.append(["reason", ce.get("reason", "")])
+    rows.append(["precision", res.precision.get("bounds", "")])
+    rows.append(
+        [
+            "time",
+            f"{res.timing.get('verify_s', 0.0):.2f} s verify"
+            + (f", {res.timing['roa_s']:.2f} s ROA" if "roa_s" in res.timing else ""),
+        ]
+    )
+    for k, v in res.artifacts.items():
+        rows.append([k, v])
+    return format_table(rows, ["verify", ""])

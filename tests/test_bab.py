@@ -1,0 +1,299 @@
+"""Branch-and-bound (lyapverify/bab.py): box bookkeeping, the float rule, the search itself.
+
+Soundness checks: proven leaves tile the region exactly and every sampled point of a proven
+leaf satisfies the condition in float64; planted violations are found *by the search* (no PGD
+before it) and re-simulate; a timeout leaves the undecided volume accounted for.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+import torch
+from torch import nn
+
+from lyapverify import nets
+from lyapverify.attack import recheck_by_simulation
+from lyapverify.bab import (
+    BaBConfig,
+    BaBState,
+    Boxes,
+    BranchAndBound,
+    ConditionGraph,
+    Queue,
+    _outward,
+    margins,
+    presplit_region,
+    region_sample_check,
+    split_boxes,
+    split_scores,
+)
+from lyapverify.certificate import generalized_decrease, rollout
+from lyapverify.problem import VerificationProblem
+from lyapverify.systems import get_system
+
+
+def lqr_pendulum():
+    """Discrete LQR (Q = I, R = 1) on the pendulum's linearisation; V = x^T P x."""
+    s = get_system("pendulum")
+    A = np.array([[1.0, 0.05], [0.05 * 9.81 / 0.5, 1 - 0.05 * 0.1 / 0.0375]])
+    B = np.array([[0.0], [0.05 / 0.0375]])
+    P = sla.solve_discrete_are(A, B, np.eye(2), np.eye(1))
+    K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    return s, K, P
+
+
+def make_problem(M=1, dom=1.0, controller=None, rho=None, clamp="clip", origin_box=0.01):
+    s, K, P = lqr_pendulum()
+    ctrl = controller or nets.LinearController(K, s.u_eq, s.x_eq, s.u_lower, s.u_upper, clamp)
+    V = nets.QuadraticLyapunov.from_matrix(P, s.x_eq)
+    sigma = {1: (1.0,), 2: (0.4, 1.6), 3: (0.3, 1.5, 1.2)}[M]
+    return VerificationProblem(
+        s,
+        ctrl,
+        V,
+        M,
+        sigma,
+        0.001,
+        torch.full((2,), -dom),
+        torch.full((2,), dom),
+        origin_box=origin_box,
+        tolerance=0.0,
+        rho=rho,
+    )
+
+
+class WeakenedController(nn.Module):
+    """The LQR law, but pushing the wrong way on ``x0 > 0.5`` (a planted violation):
+    ``u = clamp(-K x + 40 relu(x0 - 0.5), -6, 6)``."""
+
+    def __init__(self, K):
+        super().__init__()
+        self.register_buffer("K", torch.as_tensor(np.asarray(K), dtype=torch.float32))
+
+    def forward(self, x):
+        bad = torch.relu(x[:, 0:1] - 0.5) * 40.0
+        return torch.clamp(-(x @ self.K.T) + bad, -6.0, 6.0)
+
+
+def fast_config(**kw) -> BaBConfig:
+    base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
+    base.update(kw)
+    return BaBConfig(**base)
+
+
+def simulate_violation(problem, x, rho):
+    """Independent float64 re-simulation: min(decrease-side gap, rho - V) at x (> 0: violated)."""
+    p = problem.to(dtype=torch.float64)
+    x = torch.as_tensor(x, dtype=torch.float64).reshape(1, -1)
+    with torch.no_grad():
+        xs = rollout(p.system, p.controller, x, p.M)
+        F = float(generalized_decrease(p.lyapunov, xs, x, p.sigma, p.alpha)[0])
+        V = float(p.lyapunov(x).reshape(-1)[0])
+    out = float(torch.maximum(p.lower - xs, xs - p.upper).max())
+    return min(max(F - p.tolerance, out - p.tolerance), rho - V)
+
+
+# --------------------------------------------------------------------------------------
+# bookkeeping
+# --------------------------------------------------------------------------------------
+def test_outward_rounding_covers_float64_boxes():
+    lo = torch.tensor([[0.012, -0.1, 1.0 / 3.0]], dtype=torch.float64)
+    up = torch.tensor([[0.7, 0.84, 2.0 / 3.0]], dtype=torch.float64)
+    l32, u32 = _outward(lo, up, torch.float32)
+    assert l32.dtype == torch.float32
+    assert bool((l32.double() <= lo).all()) and bool((u32.double() >= up).all())
+    # and not by more than one ulp
+    assert bool((torch.nextafter(l32, torch.full_like(l32, math.inf)).double() > lo).all())
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_split_boxes_tile_the_parent(d):
+    g = torch.Generator().manual_seed(0)
+    lo = torch.rand(5, 3, generator=g)
+    up = lo + torch.rand(5, 3, generator=g) + 0.1
+    score = torch.rand(5, 3, generator=g)
+    cl, cu = split_boxes(lo, up, score, d)
+    assert cl.shape == (5 * 2**d, 3)
+    vol = torch.prod(cu - cl, dim=1).reshape(5, 2**d).sum(1)
+    assert torch.allclose(vol, torch.prod(up - lo, dim=1), rtol=1e-5)
+    # children lie in their parent; random points of the parent lie in exactly one child
+    par_lo, par_up = lo.repeat_interleave(2**d, 0), up.repeat_interleave(2**d, 0)
+    assert bool((cl >= par_lo).all() and (cu <= par_up).all())
+    x = lo + (up - lo) * torch.rand(5, 3, generator=g)
+    inside = ((x.repeat_interleave(2**d, 0) >= cl) & (x.repeat_interleave(2**d, 0) < cu)).all(1)
+    assert inside.reshape(5, 2**d).sum(1).tolist() == [1] * 5
+
+
+def test_split_scores_follow_sensitivity_and_do_not_starve_wide_dims():
+    lo = torch.zeros(2, 2)
+    up = torch.tensor([[1.0, 1.0], [0.4, 1e-8]])
+    lb = torch.tensor([[-1.0, 5.0], [-1.0, 5.0]])  # row 0: -F (unproven), row 1: level
+    ub = torch.tensor([[1.0, 9.0], [1.0, 9.0]])
+    yc = torch.tensor([[0.5, -1.0], [0.5, -1.0]])  # V(centre) < rho: the decrease side it is
+    lA = torch.zeros(2, 2, 2)
+    lA[0, 0] = torch.tensor([0.1, 10.0])  # box 0: -F is sensitive to dim 1
+    lA[1, 0] = torch.tensor([0.0, 14.5])  # box 1: dim 1 is already 1e-8 wide
+    s = split_scores(lA, lb, ub, yc, lo, up, torch.ones(2), offset=-6.0, tol=0.0)
+    assert int(s[0].argmax()) == 1
+    assert int(s[1].argmax()) == 0  # the regression: never bisect a degenerate dim forever
+
+
+def test_presplit_preserves_volume():
+    lo = torch.tensor([[0.012, -12.0], [-0.012, 0.012]])
+    up = torch.tensor([[12.0, 12.0], [0.012, 12.0]])
+    pl, pu = presplit_region(lo, up, 64, torch.tensor([24.0, 24.0]))
+    assert 64 <= pl.shape[0] <= 256
+    assert math.isclose(
+        float(torch.prod(pu - pl, 1).sum()), float(torch.prod(up - lo, 1).sum()), rel_tol=1e-6
+    )
+
+
+def test_queue_is_lifo_and_keeps_boxes():
+    def boxes(v, k):
+        lo = torch.full((k, 2), float(v))
+        return Boxes(lo, lo + 1, torch.zeros(k, 3), torch.ones(k, 3, dtype=torch.float64))
+
+    q = Queue()
+    q.push(boxes(0, 5))
+    q.push(boxes(1, 3))
+    b = q.pop(4)
+    assert len(b) == 4 and len(q) == 4
+    assert sorted(b.lo[:, 0].tolist()) == [0.0, 1.0, 1.0, 1.0]
+    assert math.isclose(q.volume(), 4.0)
+
+
+def test_float_rule_needs_a_relative_margin():
+    lb = torch.tensor([[1e-6, 5.0, -1.0]])  # -F, one margin, V - rho_g
+    scale = torch.tensor([[10.0, 6.0, 2.0]], dtype=torch.float64)
+    dec, lvl, dec_raw, lvl_raw = margins(lb, scale, offset=0.0, tol=0.0, tau=1e-4)
+    assert float(dec_raw) > 0 and float(dec) < 0  # holds as computed, not by the float rule
+    dec64, *_ = margins(lb, scale, offset=0.0, tol=0.0, tau=1e-12)
+    assert float(dec64) > 0
+    assert float(lvl_raw) == -1.0
+
+
+# --------------------------------------------------------------------------------------
+# the search
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lqr_graph():
+    return ConditionGraph(make_problem(M=1), rho_graph=0.0)
+
+
+def _tiles_region(state: BaBState) -> float:
+    return state.proven_volume() + state.undecided_volume() - state.region_volume
+
+
+def test_lqr_verifies_and_proven_leaves_are_sound(lqr_graph):
+    bab = BranchAndBound(lqr_graph, fast_config())
+    res, state = bab.run(12.0, progress=False)
+    assert res.status == "verified", res
+    assert res.undecided_volume == 0.0
+    assert math.isclose(res.proven_volume, res.region_volume, rel_tol=1e-9)
+    assert math.isclose(res.region_volume, 4.0 - 0.02**2, rel_tol=1e-6)
+    # sampled containment: points of proven leaves satisfy the condition in float64
+    leaves = Boxes.cat([b for parts in state.leaves.values() for b in parts])
+    g = torch.Generator().manual_seed(1)
+    idx = torch.randint(0, len(leaves), (4000,), generator=g)
+    lo, up = leaves.lo[idx].double(), leaves.up[idx].double()
+    x = lo + (up - lo) * torch.rand(lo.shape, generator=g, dtype=torch.float64)
+    hole = x.abs().amax(1) >= 0.01
+    rc = recheck_by_simulation(lqr_graph.problem, x[hole], rho=12.0)
+    assert not bool(rc.confirmed.any())
+
+
+def test_float64_recheck_path_and_float64_mode(lqr_graph):
+    # a huge float32 margin sends every leaf through the float64 re-bound
+    bab = BranchAndBound(lqr_graph, fast_config(fp32_margin=1.0))
+    res, _ = bab.run(12.0, progress=False)
+    assert res.status == "verified" and res.stats["fp64_domains"] > 0
+    bab64 = BranchAndBound(lqr_graph, fast_config(dtype="float64"))
+    res64, _ = bab64.run(12.0, progress=False)
+    assert res64.status == "verified"
+
+
+def test_level_above_the_largest_is_falsified_by_the_search(lqr_graph):
+    # PGD + float64 sampling give a falsified level; the search alone must find a witness
+    # above it (box centres / in-search PGD), and the witness must re-simulate.
+    p = lqr_graph.problem
+    chk = region_sample_check(p, 1e9, n=20000, seed=0)
+    assert chk["violations"] > 0
+    rho = 1.05 * chk["first"]["V"]
+    bab = BranchAndBound(lqr_graph, fast_config())
+    res, state = bab.run(rho, progress=False)
+    assert res.status == "falsified"
+    cex = res.counterexample
+    assert simulate_violation(p, cex["x"], rho) > 0
+    assert cex["V"] < rho
+
+
+def test_weakened_controller_is_falsified_inside_the_search():
+    s, K, P = lqr_pendulum()
+    p = make_problem(M=1, controller=WeakenedController(K))
+    g = ConditionGraph(p, rho_graph=12.0)
+    res, _ = BranchAndBound(g, fast_config()).run(12.0, progress=False)
+    assert res.status == "falsified"
+    x = res.counterexample["x"]
+    assert x[0] > 0.5  # in the weakened part
+    assert simulate_violation(p, x, 12.0) > 0
+
+
+def test_timeout_is_unknown_with_undecided_volume(lqr_graph):
+    import time
+
+    bab = BranchAndBound(lqr_graph, fast_config())
+    res, state = bab.run(12.0, progress=False, deadline=time.perf_counter() - 1.0)
+    assert res.status == "unknown" and res.reason == "timeout"
+    assert math.isclose(res.undecided_volume, res.region_volume, rel_tol=1e-6)
+    # stop after two iterations: partial progress, nothing lost
+    calls = []
+
+    def stop(st):
+        calls.append(st.proven_volume())
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    saved = []
+    with pytest.raises(KeyboardInterrupt):
+        bab.run(
+            12.0,
+            progress=False,
+            on_iteration=stop,
+            checkpoint=lambda st: saved.append(st.state_dict()),
+        )
+    restored = BaBState.from_state_dict(saved[-1], "cpu")
+    assert abs(_tiles_region(restored)) < 1e-6 * restored.region_volume
+    assert restored.proven_volume() >= calls[-1] - 1e-12
+    res2, st2 = bab.run(12.0, restored, progress=False)
+    assert res2.status == "verified"
+    assert math.isclose(st2.proven_volume(), st2.region_volume, rel_tol=1e-9)
+
+
+def test_one_tree_serves_several_levels(lqr_graph):
+    bab = BranchAndBound(lqr_graph, fast_config())
+    r1, st = bab.run(6.0, progress=False)
+    assert r1.status == "verified"
+    d1 = st.stats["domains"]
+    r2, st = bab.run(12.0, st, progress=False)  # raise the level: re-open what V >= 6 proved
+    assert r2.status == "verified" and st.stats["domains"] > d1
+    d2 = st.stats["domains"]
+    r3, st = bab.run(9.0, st, progress=False)  # lower it: everything stays proven
+    assert r3.status == "verified" and st.stats["domains"] == d2
+
+
+def test_condition_graph_is_what_onnxruntime_runs(lqr_graph):
+    chk = lqr_graph.check
+    assert chk["passed"] and chk["engine_max_scaled_err"] < 1e-4
+    assert lqr_graph.K == 2 + 2 * 1 * 2
+    assert len(lqr_graph.sha256) == 64
+
+
+def test_multistep_relu_clamp_graph_matches_onnxruntime():
+    """M = 3 with the ReLU-written clamp (the flagship's shape): the bound engine must compute
+    the same function as onnxruntime, or ConditionGraph refuses to prove it."""
+    g = ConditionGraph(make_problem(M=3, clamp="relu"), rho_graph=0.0)
+    assert g.check["engine_max_scaled_err"] < 1e-4
