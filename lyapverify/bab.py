@@ -39,7 +39,8 @@ The engine computes bounds in the working precision without outward rounding. A 
 in float32 counts only when its proving margin exceeds ``fp32_margin * S`` row by row, ``S``
 a magnitude scale of the row's computation (:func:`row_scale`: ``1 + |lb| + |ub|``, plus twice
 the box's ``|V|`` bound for ``-F``, a difference of V values, and twice the domain's largest
-``|bound|`` for the margins ``x_{k+i} - lo``). Leaves proven with a smaller margin are
+``|bound|`` for the margins ``x_{k+i} - lo``; and never below the engine's ``magnitude``, the
+largest |value| of any intermediate interval of the box). Leaves proven with a smaller margin are
 re-bounded from scratch in float64 (no float32 parent bounds are reused) and count when the
 float64 margin exceeds ``fp64_margin * S``; otherwise their subtree continues in float64.
 Float32 and float64 boxes live in separate queues. Calibration (``tools``-free, measured on
@@ -771,13 +772,23 @@ class BranchAndBound:
             return_A=want_A and method != "ibp",
             return_intermediate=self.config.parent_bounds and method != "ibp",
             ref_bounds=ref,
+            return_magnitude=True,
         )
         self._bound_s += time.perf_counter() - t0
         return res
 
-    def _combine(self, boxes: Boxes, lb_new: torch.Tensor, ub: torch.Tensor) -> None:
-        """``lb = max(lb, lb_new)`` row by row, with the scale of whichever produced it."""
+    def _combine(
+        self, boxes: Boxes, lb_new: torch.Tensor, ub: torch.Tensor, magnitude: torch.Tensor | None
+    ) -> None:
+        """``lb = max(lb, lb_new)`` row by row, with the scale of whichever produced it.
+
+        The scale is at least the engine's ``magnitude`` (the largest |value| of any
+        intermediate interval of the box): rounding in the engine's affine arithmetic grows
+        with that, which can exceed the output rows' own size (e.g. a large pre-clamp value).
+        """
         S_new = row_scale(lb_new, ub, self.graph.rho_graph, self.domain_scale)
+        if magnitude is not None:
+            S_new = torch.maximum(S_new, magnitude.to(S_new).reshape(-1, 1))
         lb_new = torch.nan_to_num(lb_new, nan=-math.inf)
         take = lb_new >= boxes.lb
         boxes.lb = torch.where(take, lb_new, boxes.lb)
@@ -811,7 +822,7 @@ class BranchAndBound:
         else:
             r = self._bound(dtype, batch, "ibp", False)
             ub = r.ub
-            self._combine(batch, r.lb, r.ub)
+            self._combine(batch, r.lb, r.ub, r.magnitude)
             proven, near, _ = self._decide(batch, dtype, offset)
         open_boxes, open_ub, lA = batch, ub, None
         if cfg.method != "ibp":
@@ -822,7 +833,7 @@ class BranchAndBound:
                 r2 = self._bound(dtype, sub, cfg.method, True)
                 state.stats["crown_domains"] += len(sub)
                 sub_ub = torch.minimum(ub[idx], r2.ub)
-                self._combine(sub, r2.lb, sub_ub)
+                self._combine(sub, r2.lb, sub_ub, r2.magnitude)
                 sub.inter = r2.intermediate if cfg.parent_bounds else None
                 p2, n2, _ = self._decide(sub, dtype, offset)
                 done = batch.select(proven.nonzero().reshape(-1))

@@ -116,18 +116,25 @@ def test_composed_closed_loop_reexport(shared_dir):
             return torch.cat([self.lyap(xn) - 0.999 * self.lyap(x), xn], 1)
 
     step = Step()
-    x = torch.rand(64, 2) * 24 - 12
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(64, 2, generator=g) * 24 - 12
     data = _export(step, (x[:2],))
     (y,) = _ort(data, {"x": x.numpy()})
     with torch.no_grad():
         np.testing.assert_allclose(y, step(x).numpy(), rtol=1e-4, atol=1e-2)
-    bg = BoundedGraph(onnx.load_from_string(data))
     from lyapverify.bounds.testing import check_sound
 
-    xl = torch.rand(8, 2) * 20 - 10
+    xl = torch.rand(64, 2, generator=g) * 20 - 10
     xu = xl + 0.3
+    # float64: sound to rounding of the sampled evaluation
+    bg64 = BoundedGraph(onnx.load_from_string(data), dtype=torch.float64)
     for m in ("ibp", "crown"):
-        check_sound(bg, xl, xu, method=m, rtol=1e-4, atol=1e-3)
+        check_sound(bg64, xl.double(), xu.double(), method=m, rtol=1e-9, atol=1e-9)
+    # float32 (no outward rounding): within the engine's documented eps * magnitude allowance;
+    # V reaches ~1e4 here, so a plain relative tolerance on the output is not enough.
+    bg = BoundedGraph(onnx.load_from_string(data))
+    for m in ("ibp", "crown"):
+        check_sound(bg, xl, xu, method=m, rtol=1e-4, atol=1e-3, mag_tol=256)
 
 
 def test_batch_dependent_shapes_and_constants():
