@@ -752,7 +752,9 @@ def _prune(atoms: list, out: Expr) -> list:
         return atoms
     remap = {old: new for new, old in enumerate(keep)}
     new_atoms = [None] + [atoms[k] for k in keep[1:]]
-    for e in [e for a in new_atoms[1:] for e in a.inputs] + [out]:
+    # atoms may share one input expression object: renumber each object exactly once
+    exprs = [e for a in new_atoms[1:] for e in a.inputs] + [out]
+    for e in {id(e): e for e in exprs}.values():
         e.terms = {remap[j]: W for j, W in e.terms.items()}
     return new_atoms
 
