@@ -25,7 +25,7 @@ def __getattr__(name: str):
 
         return find_counterexamples
     if name == "verify":
-        from lyapverify.verify import verify
+        from lyapverify.verifier import verify
 
         return verify
     raise AttributeError(f"module 'lyapverify' has no attribute {name!r}")

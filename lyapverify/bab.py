@@ -33,6 +33,20 @@ pass of the same graph, free), and :func:`lyapverify.attack.attack_boxes` on the
 boxes every ``attack_interval`` iterations. A candidate counts only after
 :func:`lyapverify.attack.recheck_by_simulation` confirms it in float64 by plain simulation.
 
+Mapping a region (``on_counterexample="continue"``)
+-------------------------------------------------
+By default the first confirmed counterexample ends the search (``falsified``). With
+``on_counterexample="continue"`` the search goes on: confirmed counterexamples are recorded
+(up to ``max_counterexamples``), the boxes holding them keep being split, and an open box whose
+every side is at most ``min_width`` times X's width in that dimension is set aside (as
+*falsified* when its centre or a PGD point in it is a confirmed counterexample, else as
+undecided). The result then splits X minus the origin box into proven, falsified and undecided
+volume: a map of where the condition provably holds, for conditions that are false somewhere.
+``min_width`` also bounds the depth in the default mode. The problem may supply its own
+float64 re-simulation as ``problem.recheck(x, rho=, tol=)`` (same result type as
+:func:`lyapverify.attack.recheck_by_simulation`, which is used otherwise), e.g. for conditions
+whose weights depend on the state.
+
 Float soundness
 ---------------
 The engine computes bounds in the working precision without outward rounding. A leaf proven
@@ -99,6 +113,9 @@ class BaBConfig:
     max_frontier: int = 2_000_000  # open boxes kept at most (beyond: stop, unknown)
     checkpoint_interval: float = 30.0  # seconds between checkpoints (0: every iteration)
     seed: int = 0
+    on_counterexample: str = "stop"  # stop | continue (map proven / falsified / undecided)
+    min_width: float = 0.0  # set aside open boxes no wider than this fraction of X (0: never)
+    max_counterexamples: int = 100  # continue mode: confirmed counterexamples kept
 
     @classmethod
     def from_spec(cls, v: Any, seed: int = 0) -> BaBConfig:
@@ -114,7 +131,8 @@ class BaBResult:
 
     ``status``: verified | falsified | unknown; ``counterexample``: the float64-confirmed
     point (``{"x", "reason", "V", "F", "violation", ...}``) when falsified; volumes in the
-    units of X (``proven + undecided = region`` up to rounding); ``stats``: counters.
+    units of X (``proven + falsified + undecided = region`` up to rounding; set-aside boxes
+    count as falsified or undecided); ``stats``: counters.
     """
 
     status: str
@@ -125,6 +143,8 @@ class BaBResult:
     region_volume: float
     stats: dict[str, Any]
     reason: str = ""
+    falsified_volume: float = 0.0  # set-aside boxes holding a confirmed counterexample
+    counterexamples: list[dict[str, Any]] = field(default_factory=list)  # continue mode
 
 
 # --------------------------------------------------------------------------------------
@@ -509,6 +529,9 @@ class BaBState:
         if work_dtype != torch.float64:
             self.queues[torch.float64] = Queue()
         self.leaves: dict[torch.dtype, list[Boxes]] = {d: [] for d in self.queues}
+        # boxes at the minimum width, not proven: (boxes [float64], falsified [bool])
+        self.set_aside: list[tuple[Boxes, torch.Tensor]] = []
+        self.counterexamples: list[dict[str, Any]] = []
         self.region_volume = 0.0
         self.stats: dict[str, Any] = {
             "domains": 0,
@@ -544,7 +567,29 @@ class BaBState:
         return sum(len(q) for q in self.queues.values())
 
     def undecided_volume(self) -> float:
-        return sum(q.volume() for q in self.queues.values())
+        aside = sum(b.select(~f).volume() for b, f in self.set_aside if bool((~f).any()))
+        return sum(q.volume() for q in self.queues.values()) + aside
+
+    def falsified_volume(self) -> float:
+        return sum(b.select(f).volume() for b, f in self.set_aside if bool(f.any()))
+
+    def add_set_aside(self, boxes: Boxes, falsified: torch.Tensor) -> None:
+        if len(boxes) > 0:
+            d64 = torch.float64
+            b = Boxes(boxes.lo.to(d64), boxes.up.to(d64), boxes.lb.to(d64), boxes.scale)
+            self.set_aside.append((b, falsified.to(torch.bool)))
+            if len(self.set_aside) > 64:
+                self.set_aside = [
+                    (
+                        Boxes.cat([b for b, _ in self.set_aside]),
+                        torch.cat([f for _, f in self.set_aside]),
+                    )
+                ]
+
+    def add_counterexample(self, cex: dict[str, Any], cap: int) -> None:
+        self.counterexamples.append(cex)
+        self.counterexamples.sort(key=lambda c: -float(c.get("violation", 0.0)))
+        del self.counterexamples[int(cap) :]
 
     def proven_volume(self) -> float:
         return sum(b.volume() for parts in self.leaves.values() for b in parts)
@@ -566,6 +611,13 @@ class BaBState:
         Open boxes already proven by their inherited bounds at ``rho`` become leaves.
         """
         moved = 0
+        if self.rho is not None and float(rho) != self.rho and self.set_aside:
+            # a new level: set-aside boxes are open again (bounds from scratch, float64)
+            back = Boxes.cat([b for b, _ in self.set_aside])
+            back.lb = torch.full_like(back.lb, -math.inf)
+            self.set_aside, self.counterexamples = [], []
+            self.queues[torch.float64].push(back.to(self.device))
+            moved += len(back)
         for dtype in list(self.queues):
             tau = _tau(dtype, config)
             if self.leaves[dtype]:
@@ -602,6 +654,8 @@ class BaBState:
             "stats": dict(self.stats),
             "queues": {dname(d): [c.state() for c in q.chunks] for d, q in self.queues.items()},
             "leaves": {dname(d): [b.state() for b in parts] for d, parts in self.leaves.items()},
+            "set_aside": [(b.state(), f.cpu()) for b, f in self.set_aside],
+            "counterexamples": list(self.counterexamples),
         }
 
     @classmethod
@@ -617,6 +671,11 @@ class BaBState:
         for name, parts in d["leaves"].items():
             dt = getattr(torch, name)
             st.leaves[dt] = [Boxes.from_state(b, dt, device) for b in parts]
+        st.set_aside = [
+            (Boxes.from_state(b, torch.float64, device), f.to(device))
+            for b, f in d.get("set_aside", [])
+        ]
+        st.counterexamples = list(d.get("counterexamples", []))
         return st
 
 
@@ -630,11 +689,12 @@ def _tau(dtype: torch.dtype, config: BaBConfig) -> float:
 @dataclass
 class _StepOut:
     leaves: dict[torch.dtype, list[Boxes]] = field(default_factory=dict)
-    open: dict[torch.dtype, list[tuple[Boxes, torch.Tensor, torch.Tensor]]] = field(
+    open: dict[torch.dtype, list[tuple[Boxes, torch.Tensor, torch.Tensor, torch.Tensor]]] = field(
         default_factory=dict
-    )  # (boxes, scores, badness)
+    )  # (boxes, scores, badness, holds a confirmed counterexample)
     fresh: dict[torch.dtype, list[Boxes]] = field(default_factory=dict)  # pushed unsplit
     counterexample: dict[str, Any] | None = None
+    found: list[dict[str, Any]] = field(default_factory=list)  # continue mode
 
 
 class BranchAndBound:
@@ -712,6 +772,8 @@ class BranchAndBound:
                     status, cex = "falsified", out.counterexample
                     reason = out.counterexample.get("reason", "")
                     break
+                for c in out.found:
+                    state.add_counterexample(c, cfg.max_counterexamples)
                 self._commit(state, out, offset)
                 state.stats["iterations"] += 1
                 state.stats["max_frontier"] = max(state.stats["max_frontier"], state.open_count())
@@ -733,8 +795,12 @@ class BranchAndBound:
             raise
         finally:
             bar.close()
-        if status == "verified" and state.open_count() > 0:
+        if status != "falsified" and state.counterexamples:
+            status, cex = "falsified", state.counterexamples[0]
+            reason = cex.get("reason", "")
+        if status == "verified" and (state.open_count() > 0 or state.set_aside):
             status = "unknown"
+            reason = reason or "boxes at the minimum width are undecided"
         res = BaBResult(
             status=status,
             rho=float(rho),
@@ -744,6 +810,8 @@ class BranchAndBound:
             region_volume=region,
             stats=dict(state.stats),
             reason=reason,
+            falsified_volume=state.falsified_volume(),
+            counterexamples=list(state.counterexamples) or ([cex] if cex is not None else []),
         )
         return res, state
 
@@ -882,10 +950,15 @@ class BranchAndBound:
         centre = 0.5 * (open_boxes.lo + open_boxes.up)
         with torch.no_grad():
             yc = self.graph.graph(dtype).forward(centre)
-        cex = self._check_points(state, centre, yc, rho, offset)
-        if cex is not None:
-            out.counterexample = cex
-            return out
+        flagged = torch.zeros(len(open_boxes), dtype=torch.bool, device=open_boxes.lo.device)
+        if cfg.on_counterexample == "continue":
+            found, flagged = self._check_points_all(state, centre, yc, rho, offset)
+            out.found.extend(found)
+        else:
+            cex = self._check_points(state, centre, yc, rho, offset)
+            if cex is not None:
+                out.counterexample = cex
+                return out
         score = split_scores(
             lA,
             open_boxes.lb,
@@ -900,13 +973,18 @@ class BranchAndBound:
         )
         _, _, dec_raw, lvl_raw = margins(open_boxes.lb, open_boxes.scale, offset, self.tol, 0.0)
         badness = -torch.maximum(dec_raw, lvl_raw)
-        out.open[dtype].append((open_boxes, score, badness))
         # PGD on the worst open boxes
         it = state.stats["iterations"]
         if cfg.attack_interval > 0 and it % cfg.attack_interval == 0:
-            cex = self._attack(state, open_boxes, badness, rho)
-            if cex is not None:
-                out.counterexample = cex
+            if cfg.on_counterexample == "continue":
+                found, hit = self._attack_all(state, open_boxes, badness, rho)
+                out.found.extend(found)
+                flagged = flagged | hit
+            else:
+                cex = self._attack(state, open_boxes, badness, rho)
+                if cex is not None:
+                    out.counterexample = cex
+        out.open[dtype].append((open_boxes, score, badness, flagged))
         return out
 
     def _commit(self, state: BaBState, out: _StepOut, offset: float) -> None:
@@ -916,8 +994,21 @@ class BranchAndBound:
         for dt, parts in out.fresh.items():
             for b in parts:
                 state.queues[dt].push(b)
+        if self.config.min_width > 0:  # set aside boxes at the minimum width
+            for dt, parts in out.open.items():
+                kept = []
+                for b, score, bad, flag in parts:
+                    rel = (b.up - b.lo).double() / self.widths.double()
+                    small = rel.amax(dim=1) <= self.config.min_width
+                    if bool(small.any()):
+                        idx = small.nonzero().reshape(-1)
+                        state.add_set_aside(b.select(idx).strip(), flag[idx])
+                        keep = (~small).nonzero().reshape(-1)
+                        b, score, bad, flag = b.select(keep), score[keep], bad[keep], flag[keep]
+                    kept.append((b, score, bad, flag))
+                out.open[dt] = kept
         total_open = state.open_count() + sum(
-            len(b) for parts in out.open.values() for b, _, _ in parts
+            len(b) for parts in out.open.values() for b, _, _, _ in parts
         )
         cfg = self.config
         d = 1
@@ -929,7 +1020,9 @@ class BranchAndBound:
             )
             d = max(1, min(d, cfg.max_split_dims))
         for dt, parts in out.open.items():
-            for b, score, _ in parts:
+            for b, score, _, _ in parts:
+                if len(b) == 0:
+                    continue
                 clo, cup = split_boxes(b.lo, b.up, score, d)
                 r = 2**d
                 inter = b.inter.repeat_interleave(r) if b.inter is not None else None
@@ -960,10 +1053,86 @@ class BranchAndBound:
         order = torch.argsort(v[cand], descending=True)[:256]
         return self._confirm(x[cand[order]], rho, "box centre")
 
-    def _confirm(self, x: torch.Tensor, rho: float, how: str) -> dict[str, Any] | None:
+    def _recheck(self, x: torch.Tensor, rho: float):
+        """Float64 re-simulation: the problem's own ``recheck`` if it has one."""
+        own = getattr(self.problem, "recheck", None)
+        if own is not None:
+            return own(x.detach(), rho=rho, tol=self.tol)
         from lyapverify.attack import recheck_by_simulation
 
-        rc = recheck_by_simulation(self.problem, x.detach(), rho=rho, tol=self.tol)
+        return recheck_by_simulation(self.problem, x.detach(), rho=rho, tol=self.tol)
+
+    def _check_points_all(
+        self, state: BaBState, x: torch.Tensor, y: torch.Tensor, rho: float, offset: float
+    ) -> tuple[list[dict[str, Any]], torch.Tensor]:
+        """Continue mode: every candidate among ``x [B, n]`` re-checked in float64. Returns
+        the confirmed ones (worst first, at most ``max_counterexamples``) and a ``[B]`` mask."""
+        from lyapverify.unroll import violation
+
+        yy = y.double().clone()
+        yy[:, -1] = yy[:, -1] + offset
+        cand = (violation(yy, self.tol) > 0).nonzero().reshape(-1)
+        mask = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+        if cand.numel() == 0:
+            return [], mask
+        state.stats["centre_candidates"] += int(cand.numel())
+        return self._confirm_all(x, cand, rho, "box centre", mask)
+
+    def _confirm_all(self, x, cand, rho, how, mask):
+        rc = self._recheck(x[cand], rho)
+        ok = rc.confirmed.to(mask.device)
+        mask[cand[ok]] = True
+        found = []
+        idx = torch.nonzero(rc.confirmed).reshape(-1)
+        order = idx[torch.argsort(rc.violation[idx], descending=True)]
+        for i in order[: int(self.config.max_counterexamples)].tolist():
+            found.append(
+                {
+                    "x": rc.x[i].tolist(),
+                    "reason": rc.reasons[i],
+                    "V": float(rc.V[i]),
+                    "F": float(rc.F[i]),
+                    "violation": float(rc.violation[i]),
+                    "found_by": how,
+                    "rho": float(rho),
+                }
+            )
+        return found, mask
+
+    def _attack_all(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
+        """Continue mode: PGD in the worst boxes; all confirmed points and a ``[B]`` mask."""
+        from lyapverify.attack import attack_boxes
+
+        cfg = self.config
+        t0 = time.perf_counter()
+        mask = torch.zeros(len(boxes), dtype=torch.bool, device=boxes.lo.device)
+        k = min(int(cfg.attack_boxes), len(boxes))
+        if k == 0:
+            return [], mask
+        idx = torch.argsort(badness, descending=True)[:k]
+        cond = self._condition(rho)
+        dt = cond.lower.dtype
+        x, v = attack_boxes(
+            cond,
+            boxes.lo[idx].to(dt),
+            boxes.up[idx].to(dt),
+            steps=cfg.attack_steps,
+            restarts=cfg.attack_restarts,
+            tol=self.tol,
+            seed=cfg.seed + state.stats["iterations"],
+        )
+        state.stats["attacks"] += 1
+        found: list[dict[str, Any]] = []
+        hit = (v > 0).nonzero().reshape(-1)
+        if hit.numel() > 0:
+            sub = torch.zeros(k, dtype=torch.bool, device=mask.device)
+            found, sub = self._confirm_all(x, hit, rho, "PGD in a box", sub)
+            mask[idx[sub]] = True
+        state.stats["attack_s"] += time.perf_counter() - t0
+        return found, mask
+
+    def _confirm(self, x: torch.Tensor, rho: float, how: str) -> dict[str, Any] | None:
+        rc = self._recheck(x, rho)
         first = rc.first()
         if first is not None:
             first["found_by"] = how
@@ -1016,7 +1185,8 @@ def region_sample_check(
     p64 = problem.to(device="cpu", dtype=torch.float64)
     g = torch.Generator().manual_seed(int(seed))
     x = sample_region(int(n), p64.lower, p64.upper, p64.origin_box, p64.x_eq, g)
-    rc = recheck_by_simulation(problem, x, rho=rho)
+    own = getattr(problem, "recheck", None)
+    rc = own(x, rho=rho) if own is not None else recheck_by_simulation(problem, x, rho=rho)
     k = int(rc.confirmed.sum())
     return {
         "samples": int(n),

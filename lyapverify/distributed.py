@@ -119,7 +119,7 @@ def _has_verify_checkpoint(ctx: Any) -> bool:
     loaded = load_spec(ctx.spec_path)
     if loaded.task != "verify":
         return False
-    from lyapverify.verify import checkpoint_path, spec_hash
+    from lyapverify.verifier import checkpoint_path, spec_hash
 
     return checkpoint_path(ctx, spec_hash(loaded.model)).is_file()
 
@@ -639,7 +639,7 @@ def bab_on_boxes(bab: Any, rho: float, chunks: list[dict[str, Any]], seconds: fl
 
 def _verify_setup(p: dict[str, Any], cache: dict) -> dict[str, Any]:
     """The spec's problem, exported graph and BaB engine, built once per worker and level,
-    exactly as :func:`lyapverify.verify.verify` builds them for a fixed rho."""
+    exactly as :func:`lyapverify.verifier.verify` builds them for a fixed rho."""
     key = ("verify", p["spec"], p["fingerprint"], p["device"], float(p["rho"]))
     if key in cache:
         return cache[key]
@@ -677,10 +677,10 @@ def _verify_setup(p: dict[str, Any], cache: dict) -> dict[str, Any]:
 def execute_verify_task(kind: str, p: dict[str, Any], cache: dict) -> dict[str, Any]:
     """The phases of a verify spec spread by sub-domains (driver: ``batch.SubdomainJob``).
 
-    - ``verify-prepare``: PGD before the search (as :mod:`lyapverify.verify` does); the
+    - ``verify-prepare``: PGD before the search (as :mod:`lyapverify.verifier` does); the
       root boxes (X minus the origin box, rounded outward, presplit) as chunks.
     - ``verify-boxes``: :func:`bab_on_boxes` on the chunks for ``seconds``.
-    - ``verify-finish``: the merged verdict's report (:class:`lyapverify.verify.VerifyResult`):
+    - ``verify-finish``: the merged verdict's report (:class:`lyapverify.verifier.VerifyResult`):
       the sampled float64 re-check of a proof, the Monte Carlo volume, the plot.
     """
     t0 = time.perf_counter()
@@ -699,7 +699,7 @@ def execute_verify_task(kind: str, p: dict[str, Any], cache: dict) -> dict[str, 
 
 def _prepare(ctx: dict[str, Any], rho: float, t0: float) -> dict[str, Any]:
     from lyapverify.bab import BaBState
-    from lyapverify.verify import _pgd
+    from lyapverify.verifier import _pgd
 
     spec, problem, graph = ctx["spec"], ctx["problem"], ctx["graph"]
     v = spec.verifier
@@ -726,7 +726,7 @@ def _finish(ctx: dict[str, Any], rho: float, p: dict[str, Any]) -> dict[str, Any
     import torch
 
     from lyapverify.attack import recheck_by_simulation
-    from lyapverify.verify import VerifyResult, _statement, format_result
+    from lyapverify.verifier import VerifyResult, _statement, format_result
 
     spec, problem, graph, cfg = ctx["spec"], ctx["problem"], ctx["graph"], ctx["config"]
     m = p["merged"]

@@ -27,7 +27,7 @@ TASKS: dict[str, TaskEntry] = {
     ),
     "verify": TaskEntry(
         "lyapverify.spec.verify:VerifySpec",
-        "lyapverify.verify:run",
+        "lyapverify.verifier:run",
         "prove the M-step condition by branch-and-bound and report the certified ROA",
     ),
     "synthesize": TaskEntry(

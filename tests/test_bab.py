@@ -297,3 +297,76 @@ def test_multistep_relu_clamp_graph_matches_onnxruntime():
     the same function as onnxruntime, or ConditionGraph refuses to prove it."""
     g = ConditionGraph(make_problem(M=3, clamp="relu"), rho_graph=0.0)
     assert g.check["engine_max_scaled_err"] < 1e-4
+
+
+# --------------------------------------------------------------------------------------
+# continue mode: a map of proven / falsified / undecided volume
+# --------------------------------------------------------------------------------------
+def _boxes_of(state: BaBState):
+    """(proven, falsified, undecided) boxes as float64 ``(lo [R, n], up [R, n])``."""
+
+    def cat(parts):
+        parts = [(lo.double(), up.double()) for lo, up in parts if lo.shape[0] > 0]
+        if not parts:
+            z = torch.zeros(0, 2, dtype=torch.float64)
+            return z, z
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+    proven = cat([(b.lo, b.up) for parts in state.leaves.values() for b in parts])
+    fals = cat([(b.lo[f], b.up[f]) for b, f in state.set_aside])
+    und = cat(
+        [(b.lo[~f], b.up[~f]) for b, f in state.set_aside]
+        + [(c.lo, c.up) for q in state.queues.values() for c in q.chunks]
+    )
+    return proven, fals, und
+
+
+def _inside(x: torch.Tensor, boxes) -> torch.Tensor:
+    lo, up = boxes
+    if lo.shape[0] == 0:
+        return torch.zeros(x.shape[0], dtype=torch.bool)
+    return ((x[:, None] >= lo[None]) & (x[:, None] <= up[None])).all(-1).any(-1)
+
+
+def test_continue_mode_maps_a_planted_violation():
+    """The weakened LQR law violates the decrease condition on a known sub-region (x0 > 0.5,
+    where it pushes the wrong way; ground truth by float64 simulation of a grid). Continue
+    mode must report ``falsified``, cover that sub-region with falsified (or, at most a thin
+    rim, undecided) boxes, never prove a box that holds a violating state, and add up."""
+    s, K, P = lqr_pendulum()
+    p = make_problem(M=1, controller=WeakenedController(K))
+    g = ConditionGraph(p, rho_graph=12.0)
+    cfg = fast_config(on_counterexample="continue", min_width=1 / 64, max_counterexamples=50)
+    res, state = BranchAndBound(g, cfg).run(12.0, progress=False)
+    assert res.status == "falsified"
+    assert res.counterexamples and len(res.counterexamples) <= 50
+    for c in res.counterexamples:  # every reported point re-simulates as a violation
+        assert simulate_violation(p, c["x"], 12.0) > 0
+    assert res.counterexample is not None and res.counterexample["x"][0] > 0.5
+    total = res.proven_volume + res.falsified_volume + res.undecided_volume
+    assert math.isclose(total, res.region_volume, rel_tol=1e-9)
+    proven, fals, und = _boxes_of(state)
+    # ground truth on a fine grid, in float64 by plain simulation
+    t = torch.linspace(-0.999, 0.999, 161, dtype=torch.float64)
+    x = torch.cartesian_prod(t, t)
+    x = x[x.abs().amax(1) >= 0.01]
+    bad = recheck_by_simulation(p, x, rho=12.0).confirmed
+    assert int(bad.sum()) > 100 and bool((x[bad, 0] > 0.5).all())  # the planted region
+    # proven volume never overlaps the violating states
+    assert not bool(_inside(x[bad], proven).any())
+    # and they lie in falsified boxes, up to a thin rim of undecided ones at the region's edge
+    in_f = _inside(x[bad], fals)
+    assert bool((in_f | _inside(x[bad], und)).all())
+    assert float(in_f.double().mean()) > 0.9
+    assert res.falsified_volume > 0.5 * float(bad.double().mean()) * res.region_volume
+    # most of the good part is proven
+    assert res.proven_volume > 0.6 * res.region_volume
+
+
+def test_continue_mode_without_violations_is_verified(lqr_graph):
+    # boxes near the excluded origin box need widths below the hole's (0.01 of 2)
+    cfg = fast_config(on_counterexample="continue", min_width=1e-3)
+    res, _ = BranchAndBound(lqr_graph, cfg).run(12.0, progress=False)
+    assert res.status == "verified" and res.falsified_volume == 0.0
+    assert not res.counterexamples
+    assert math.isclose(res.proven_volume, res.region_volume, rel_tol=1e-9)

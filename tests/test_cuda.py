@@ -85,7 +85,7 @@ def test_bab_state_lives_on_cuda(tmp_path):
 
 @pytest.mark.parametrize("rho, status", [(5.0, "verified"), (30.0, "falsified")])
 def test_verify_on_cuda_same_verdict_as_cpu(tmp_path, rho, status):
-    from lyapverify.verify import verify
+    from lyapverify.verifier import verify
 
     path = verify_spec(tmp_path, f"v{rho:g}", rho, pgd_starts=1)  # BaB must find the violation
     cpu = verify(path, device="cpu")

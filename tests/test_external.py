@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import EXTERNAL_CASES, SHARED
 
-from lyapverify.verify import verify
+from lyapverify.verifier import verify
 
 SLOW_CASES = {  # the path-tracking graphs take a few seconds each: run with -m slow
     "path_tracking_state_feedback",

@@ -272,3 +272,112 @@ def test_resume_refuses_a_mismatched_checkpoint(tmp_path):
         train_certificate(
             c, s, short, TrainConfig(epochs=3), progress=False, checkpoint=ck, resume=True
         )
+
+
+# -- the robust recipe ---------------------------------------------------------------------
+def _toy_sampler():
+    from lyapverify.rl.certificate import StateSampler
+
+    system = get_system("gym_pendulum")
+    policy = from_callables(
+        lambda o: -5 * o[:, 1:2] - 1.0 * o[:, 2:3],
+        lambda o: -(1 - o[:, 0:1]) - 0.1 * o[:, 2:3] ** 2,
+        3,
+        [-2.0],
+        [2.0],
+    )
+    return StateSampler(system, policy, M=5, delta=0.05)
+
+
+def _robust_cfg(**kw):
+    base = dict(
+        recipe="robust",
+        epochs=4,
+        n_train=256,
+        batch_size=128,
+        margin=0.01,
+        mine_every=2,
+        mine_pool=512,
+        mine_keep=64,
+        mine_local=2,
+        checkpoint_every=2,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_robust_recipe_draws_fresh_states_and_mines():
+    sampler = _toy_sampler()
+    seen = []
+
+    class Recording:
+        def __call__(self, n, g):
+            d = sampler(n, g)
+            seen.append(d.x0)
+            return d
+
+        def near(self, x0, k, scale, g):
+            d = sampler.near(x0, k, scale, g)
+            assert d.x0.shape[0] <= k * x0.shape[0]
+            return d
+
+    torch.manual_seed(0)
+    cert = Certificate(None, torch.tensor([1.0, 0.0, 0.0]), 0.0, beta=0.01)
+    sigma = StepWeights(3, 5)
+    r = train_certificate(cert, sigma, None, _robust_cfg(), sampler=Recording(), progress=False)
+    # 4 fresh training draws + 2 mining pools, all different, none from the test seed
+    assert len(seen) == 6 and len(r.mining) == 2
+    assert all(not torch.equal(seen[0], s) for s in seen[1:])
+    g_test = torch.Generator().manual_seed(1)  # the test set of seed 0 (certify: seed + 1)
+    x_test = sample_states(sampler.system, 256, 0.05, g_test)
+    assert not any(torch.isclose(s[:, None], x_test[None]).all(-1).any() for s in seen)
+    assert all(set(m) >= {"pool_violations", "hard_violations"} for m in r.mining)
+    # the margin is F evaluated at alpha + margin
+    assert TrainConfig(recipe="robust", margin=0.01).train_alpha == pytest.approx(0.03)
+    assert TrainConfig(recipe="paper", margin=0.01).train_alpha == pytest.approx(0.02)
+
+
+def test_robust_resume_gives_the_uninterrupted_result(tmp_path):
+    sampler = _toy_sampler()
+
+    def fresh():
+        torch.manual_seed(0)
+        return Certificate(None, torch.tensor([1.0, 0.0, 0.0]), 0.0, beta=0.01), StepWeights(3, 5)
+
+    c1, s1 = fresh()
+    train_certificate(c1, s1, None, _robust_cfg(epochs=6), sampler=sampler, progress=False)
+    c2, s2 = fresh()
+    ck = tmp_path / "ck.pt"
+    train_certificate(
+        c2, s2, None, _robust_cfg(epochs=2), sampler=sampler, progress=False, checkpoint=ck
+    )
+    c3, s3 = fresh()
+    r = train_certificate(
+        c3,
+        s3,
+        None,
+        _robust_cfg(epochs=6),
+        sampler=sampler,
+        progress=False,
+        checkpoint=ck,
+        resume=True,
+    )
+    assert r.resumed_from == 2 and len(r.history) == 6
+    for a, b in zip(
+        [*c1.phi.parameters(), *s1.parameters()],
+        [*c3.phi.parameters(), *s3.parameters()],
+        strict=True,
+    ):
+        assert torch.equal(a, b)
+
+
+def test_near_states_stay_in_the_domain_outside_the_ball():
+    sampler = _toy_sampler()
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.tensor([[3.1, 7.9], [0.06, 0.0], [-3.1, -7.9]])
+    d = sampler.near(x0, 200, 0.05, g)
+    x = d.x0
+    assert x.shape[0] > 300
+    assert (x[:, 0] >= -math.pi).all() and (x[:, 0] < math.pi).all()
+    assert (x[:, 1].abs() <= 8.0).all()
+    assert (x.norm(dim=1) >= 0.05).all()

@@ -22,7 +22,7 @@ task: rl-certify
 env: pendulum
 policy: {policy}
 M: 3
-train: {{n_train: 256, epochs: 2, batch_size: 128}}
+train: {{n_train: 256, epochs: 2, batch_size: 128, mine_every: 1, mine_pool: 2000, mine_keep: 64}}
 n_test: 300
 equilibrium: {{steps: 200, tail: 20}}
 figure_grid: 15
@@ -121,10 +121,13 @@ def test_tiny_end_to_end(tmp_path, capsys, ppo_policy):
     assert s.shape == (50, 3) and np.allclose(s.sum(1), 3.0, atol=1e-4)
 
     # the stored certificate evaluates without training and gives the same numbers
+    assert r["recipe"] == "robust" and r["train"]["mining"] and r["train"]["train_alpha"] > 0.02
     spec2 = _spec(
         tmp_path,
         f"{{algo: ppo, file: {ppo_policy}}}",
-        f"certificate: {r['certificate_file']}\nfigures: false\nexports: false\n",
+        f"certificate: {r['certificate_file']}\nfigures: false\nexports: false\n"
+        "formal: {budget_s: 4, presplit: 16, batch_size: 256, min_width: 0.05, "
+        "check_samples: 500}\n",
         "s2.yaml",
     )
     out2 = tmp_path / "r2.json"
@@ -132,6 +135,18 @@ def test_tiny_end_to_end(tmp_path, capsys, ppo_policy):
     r2 = json.loads(out2.read_text())
     assert r2["satisfied_fraction"] == r["satisfied_fraction"]
     assert r2["baseline_satisfied_fraction"] == r["baseline_satisfied_fraction"]
+    # the formal section: what was proven, in volumes that add up, soundly
+    f = r2["formal"]
+    assert f["status"] in ("proven", "falsified", "unknown")
+    total = f["proven_volume"] + f["falsified_volume"] + f["undecided_volume"]
+    assert total == pytest.approx(f["region_volume"], rel=1e-6)
+    assert f["region_volume"] == pytest.approx(2 * np.pi * 16 - 0.1**2, rel=1e-6)
+    assert f["excluded"] == "max_i |x_i| < 0.05"
+    assert f["check_in_proven_boxes"]["violations"] == 0
+    assert f["graph"]["check"]["passed"] and Path(f["graph"]["file"]).is_file()
+    assert Path(f["figure"]).is_file()
+    for c in f["counterexamples"]:
+        assert c["F"] > 0
 
     # an ONNX policy + value pair plugs in the same way (certificate.onnx merges value.onnx)
     import torch
@@ -188,6 +203,33 @@ def test_M_below_one(tmp_path, capsys, ppo_policy):
     assert main(["run", str(spec), "--no-progress"]) == 2
     err = _one_line_error(capsys)
     assert "s.yaml: M" in err and "at least 1" in err
+
+
+def test_paper_recipe_rejects_robust_fields(tmp_path, capsys, ppo_policy):
+    spec = _spec(tmp_path, f"{{algo: ppo, file: {ppo_policy}}}")
+    spec.write_text(spec.read_text().replace("train: {", "train: {recipe: paper, margin: 0.05, "))
+    assert main(["run", str(spec), "--no-progress"]) == 2
+    err = _one_line_error(capsys)
+    assert "train.margin" in err and "recipe: robust" in err
+
+
+def test_formal_needs_a_torch_policy(tmp_path, capsys, ppo_policy):
+    import torch
+
+    from lyapverify.export import to_onnx
+    from lyapverify.rl.policies import from_sb3
+
+    pol = from_sb3(ppo_policy, "ppo")
+    to_onnx(pol.actor, torch.zeros(2, 3), tmp_path / "pi.onnx", input_names=["obs"])
+    to_onnx(pol.value, torch.zeros(2, 3), tmp_path / "J.onnx", input_names=["obs"])
+    spec = _spec(
+        tmp_path,
+        f"{{algo: onnx, policy: {tmp_path / 'pi.onnx'}, value: {tmp_path / 'J.onnx'}}}",
+        "formal: {budget_s: 5}\n",
+    )
+    assert main(["run", str(spec), "--no-progress"]) == 2
+    err = _one_line_error(capsys)
+    assert "formal" in err and "torch policy" in err
 
 
 def test_bad_algo_fields(tmp_path, capsys):

@@ -22,7 +22,7 @@ from lyapverify import nets
 from lyapverify.bab import BranchAndBound
 from lyapverify.cli import main
 from lyapverify.export import to_onnx
-from lyapverify.verify import VerifyResult, verify
+from lyapverify.verifier import VerifyResult, verify
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_bab import WeakenedController, lqr_pendulum, simulate_violation  # noqa: E402

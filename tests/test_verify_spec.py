@@ -223,11 +223,15 @@ def test_domain_minus_hole_boxes():
     assert domain_minus_hole(lo, up, 0.0)[0].shape == (1, 2)
 
 
-def test_flagship_spec_loads_and_uses_only_repo_files():
-    if not FLAGSHIP.is_file():
-        pytest.skip("flagship spec not generated")
-    loaded = load_spec(FLAGSHIP)
-    spec = loaded.model
+# the flagship (jointly trained pair) and the LQR-based reference pair, both M = 3
+SHIPPED_M3 = [FLAGSHIP, REPO / "specs" / "pendulum_lqr_M3.yaml"]
+
+
+@pytest.mark.parametrize("spec_file", SHIPPED_M3, ids=lambda f: f.stem)
+def test_shipped_M3_spec_loads_and_uses_only_repo_files(spec_file):
+    if not spec_file.is_file():
+        pytest.skip("spec not shipped")
+    spec = load_spec(spec_file).model
     for path in (spec.controller.onnx, spec.lyapunov.onnx):
         assert path is not None and REPO in Path(path).resolve().parents
     assert spec.condition.M == 3 and spec.condition.sigma == [0.3, 1.5, 1.2]
@@ -235,10 +239,10 @@ def test_flagship_spec_loads_and_uses_only_repo_files():
     assert p.rho is not None and p.notes == []
 
 
-def _flagship_sample_check(n):
+def _sample_check(spec_file, n):
     from lyapverify.attack import recheck_by_simulation
 
-    p = problem_from_spec(load_spec(FLAGSHIP).model)
+    p = problem_from_spec(load_spec(spec_file).model)
     g = torch.Generator().manual_seed(2024)
     x = p.lower.double() + (p.upper - p.lower).double() * torch.rand(
         n, 2, generator=g, dtype=torch.float64
@@ -248,20 +252,22 @@ def _flagship_sample_check(n):
     return p, rc
 
 
-def test_flagship_has_no_sampled_counterexample_fast():
-    if not FLAGSHIP.is_file():
-        pytest.skip("flagship spec not generated")
-    p, rc = _flagship_sample_check(50_000)
+@pytest.mark.parametrize("spec_file", SHIPPED_M3, ids=lambda f: f.stem)
+def test_shipped_M3_has_no_sampled_counterexample_fast(spec_file):
+    if not spec_file.is_file():
+        pytest.skip("spec not shipped")
+    p, rc = _sample_check(spec_file, 50_000)
     assert not bool(rc.confirmed.any())
-    # but a level 5% above the largest clean level does have one (the check can fail)
+    # but a level 10% above the shipped one does have one (the check can fail)
     from lyapverify.attack import find_counterexamples
 
-    assert len(find_counterexamples(p.with_rho(p.rho / 0.97 * 1.05), seed=0)) > 0
+    assert len(find_counterexamples(p.with_rho(p.rho * 1.1), seed=0)) > 0
 
 
 @pytest.mark.slow
-def test_flagship_has_no_sampled_counterexample_1e6():
-    if not FLAGSHIP.is_file():
-        pytest.skip("flagship spec not generated")
-    _, rc = _flagship_sample_check(1_000_000)
+@pytest.mark.parametrize("spec_file", SHIPPED_M3, ids=lambda f: f.stem)
+def test_shipped_M3_has_no_sampled_counterexample_1e6(spec_file):
+    if not spec_file.is_file():
+        pytest.skip("spec not shipped")
+    _, rc = _sample_check(spec_file, 1_000_000)
     assert not bool(rc.confirmed.any())

@@ -4,7 +4,7 @@
 Prints seconds per call for 4,096 starts x 50 sign-gradient steps (the defaults), one torch
 thread, float32, on: the Appendix F networks (controller 2-8-8-8-1, V = |phi(x) - phi(0)| +
 ||(eps I + R^T R) x||_1 with phi 2-16-16-8-1, untrained, seeded) for M = 1 and M = 3, and the
-flagship models of ``specs/pendulum_M3.yaml`` (M = 3). Median of ``--repeat`` calls after
+LQR reference pair of ``specs/pendulum_lqr_M3.yaml`` (M = 3). Median of ``--repeat`` calls after
 one warm-up call.
 
 usage: python tools/bench_attack.py [--repeat 5] [--device cpu|cuda] [--starts 4096] [--steps 50]
@@ -76,8 +76,8 @@ def main(argv=None) -> int:
     rows = [(f"Appendix F nets, M={M}", appendix_f_problem(M)) for M in (1, 3)]
     rows.append(
         (
-            "flagship (linear ctrl, quadratic V), M=3",
-            problem_from_spec(load_spec(REPO / "specs/pendulum_M3.yaml").model),
+            "LQR reference pair (linear ctrl, quadratic V), M=3",
+            problem_from_spec(load_spec(REPO / "specs/pendulum_lqr_M3.yaml").model),
         )
     )
     print(

@@ -83,7 +83,7 @@ def quadrotor_spec(d: Path) -> Path:
 def timed_verify(path: Path, device: str, timeout: float) -> dict:
     import torch
 
-    from lyapverify.verify import verify
+    from lyapverify.verifier import verify
 
     if device == "cpu":
         torch.set_num_threads(1)

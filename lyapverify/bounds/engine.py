@@ -19,6 +19,7 @@ METHODS = {
     "alpha-crown": "alpha-crown",
     "alpha_crown": "alpha-crown",
     "alphacrown": "alpha-crown",
+    "crown-forward": "crown-forward",  # CROWN, forward-mode intermediate bounds (bounds/forward.py)
 }
 
 
@@ -411,9 +412,10 @@ class BoundedGraph:
             # than IBP even by rounding (the IBP inside CROWN uses the tightened intervals)
             pre = Propagation(plan, xl, xu, crown=False, ref=ref).run()
             lb_pre, _, _, _ = pre.output(Cs, False)
-        prop = Propagation(
-            plan, xl, xu, crown=crown, ref=ref, best=pre.slot_lu if pre else None
-        ).run()
+        prop_cls = Propagation
+        if method == "crown-forward":
+            from lyapverify.bounds.forward import ForwardPropagation as prop_cls
+        prop = prop_cls(plan, xl, xu, crown=crown, ref=ref, best=pre.slot_lu if pre else None).run()
         lb_ibp, lb_cr, A0, bias = prop.output(Cs, crown)
         if pre is not None:
             lb_ibp = torch.fmax(lb_ibp, lb_pre)

@@ -17,8 +17,10 @@ The step-weight network σ(x) ∈ R^M_{≥0} ends in ``M · softmax`` so (1/M) �
 
 uses **all** M future states. Training minimises (eq:training_loss) mean ReLU(F) over
 rollouts of the fixed policy that start outside the δ-ball around the origin
-(Remark rem:remove_origin_ball). Since π (and so J along a rollout) is fixed, the rollouts
-and their J values are computed once, batched, before training.
+(Remark rem:remove_origin_ball). Since π (and so J along a rollout) is fixed, rollouts and
+their J values are computed batched, outside the autograd graph: once before training
+(recipe ``paper``) or for every fresh draw and mining pool (recipe ``robust``,
+:class:`TrainConfig`).
 
 Networks are Gemm + LeakyRelu (+ Abs, Mul, ReduceSum, Softmax): inside the bound engine's
 operator set, so the exported certificate can later be proven formally.
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -234,6 +237,21 @@ def residual_batched(
 # -- training (eq:training_loss, Appendix D) ---------------------------------------------
 @dataclass
 class TrainConfig:
+    """Appendix D's optimiser settings plus the ``robust`` recipe's data schedule.
+
+    ``recipe="paper"``: eq:training_loss over the fixed rollouts passed in, as in the paper.
+    ``recipe="robust"`` (needs a ``sampler``): the same loss and optimiser, but
+
+    * fresh training states every ``resample_every`` epochs (``n_train`` of them, drawn by the
+      sampler from the training generator; never the test seed);
+    * a margin: ReLU(F + margin·V(x_k)), i.e. F evaluated with ᾱ + margin (F is linear in ᾱ);
+    * counterexample mining: every ``mine_every`` epochs a pool of ``mine_pool`` fresh states
+      is scored and the ``mine_keep`` highest scores (F + margin·V, violators first) of the
+      pool and the previous hard set form the hard set, trained on in every epoch;
+      ``mine_local`` perturbed copies of each violator of the previous hard set (Gaussian,
+      ``mine_local_scale`` of the domain width) join the pool (violations lie in thin bands).
+    """
+
     alpha: float = 0.02
     epochs: int = 1000
     batch_size: int = 256
@@ -242,6 +260,20 @@ class TrainConfig:
     plateau_patience: int = 500
     grad_clip: float = 5.0
     checkpoint_every: int = 25  # epochs
+    recipe: str = "paper"  # paper | robust
+    n_train: int = 20000  # robust: fresh states per draw
+    margin: float = 0.0  # robust: ReLU(F + margin V(x_k))
+    resample_every: int = 1  # robust: epochs between fresh draws
+    mine_every: int = 10  # robust: epochs between mining rounds (0: no mining)
+    mine_pool: int = 100_000  # robust: states scored per mining round
+    mine_keep: int = 2000  # robust: size of the hard set
+    mine_local: int = 0  # robust: perturbed copies of each hard violator scored per round
+    mine_local_scale: float = 0.01  # robust: their spread, as a fraction of the domain width
+
+    @property
+    def train_alpha(self) -> float:
+        """The ᾱ the loss uses: ᾱ + margin (ReLU(F_ᾱ + m V) = ReLU(F_{ᾱ+m}))."""
+        return self.alpha + (self.margin if self.recipe == "robust" else 0.0)
 
 
 @dataclass
@@ -250,45 +282,149 @@ class TrainResult:
     train_s: float = 0.0
     epochs_done: int = 0
     resumed_from: int = 0
+    mining: list[dict[str, float]] = field(default_factory=list)  # robust: one per round
+
+
+Sampler = Callable[[int, torch.Generator], Rollouts]
+
+
+class StateSampler:
+    """The robust recipe's data: ``sampler(n, g)`` rolls out ``n`` uniform states outside the
+    δ-ball; ``sampler.near(x0, k, scale, g)`` rolls out ``k`` Gaussian perturbations of each
+    ``x0 [N, n]`` (standard deviation ``scale`` × the domain width; angles wrapped, other
+    coordinates clipped to the domain, states in the δ-ball dropped). ``g`` is the caller's
+    training generator (never the test seed)."""
+
+    def __init__(
+        self,
+        system: System,
+        policy: Policy,
+        M: int,
+        delta: float,
+        dtype=None,
+        device=None,
+        chunk: int = 65536,
+    ):
+        self.system, self.policy, self.M, self.delta = system, policy, int(M), float(delta)
+        self.dtype = dtype or system.domain_lower.dtype
+        self.device = device or system.domain_lower.device
+        self.chunk = int(chunk)
+
+    def rollouts(self, x0: torch.Tensor) -> Rollouts:
+        return collect_rollouts(self.system, self.policy, x0.to(self.device), self.M, self.chunk)
+
+    def __call__(self, n: int, g: torch.Generator) -> Rollouts:
+        return self.rollouts(sample_states(self.system, n, self.delta, g, self.dtype))
+
+    def near(self, x0: torch.Tensor, k: int, scale: float, g: torch.Generator) -> Rollouts:
+        lo = self.system.domain_lower.to(self.dtype).cpu()
+        hi = self.system.domain_upper.to(lo.dtype).cpu()
+        base = x0.detach().to("cpu", lo.dtype).repeat_interleave(int(k), dim=0)
+        x = base + scale * (hi - lo) * torch.randn(base.shape, generator=g, dtype=lo.dtype)
+        x = torch.minimum(torch.maximum(wrap_states(self.system, x), lo), hi)
+        x = x[wrap_states(self.system, x).norm(dim=-1) >= self.delta]
+        return self.rollouts(x)
+
+
+def cat_rollouts(parts: list[Rollouts]) -> Rollouts:
+    parts = [p for p in parts if p.obs.shape[0] > 0] or parts[:1]
+    return Rollouts(
+        torch.cat([p.obs for p in parts]),
+        torch.cat([p.J for p in parts]),
+        torch.cat([p.x0 for p in parts]),
+    )
+
+
+def _select(data: Rollouts, idx: torch.Tensor) -> Rollouts:
+    return Rollouts(data.obs[idx], data.J[idx], data.x0[idx])
+
+
+@torch.no_grad()
+def mine_hard_states(
+    pool: Rollouts,
+    hard: Rollouts | None,
+    cert: Certificate,
+    sigma: StepWeights,
+    alpha: float,
+    keep: int,
+    extra: Rollouts | None = None,
+) -> tuple[Rollouts, dict[str, float]]:
+    """The ``keep`` rollouts of ``pool`` ∪ ``hard`` ∪ ``extra`` with the largest F (at
+    ``alpha``, the training ᾱ + margin): the hard set of the next epochs. Returns it and
+    ``{"pool_violations", "pool_max_F", "hard_violations"}`` (violations: F > 0 at ``alpha``;
+    ``pool_violations`` counts the uniform pool only, an unbiased violation rate)."""
+    F_pool = residual_batched(pool, cert, sigma, alpha)
+    info = {"pool_violations": int((F_pool > 0).sum()), "pool_max_F": float(F_pool.max())}
+    cand, F = pool, F_pool
+    for more in (hard, extra):
+        if more is not None and more.obs.shape[0] > 0:
+            cand = cat_rollouts([cand, more])
+            F = torch.cat([F, residual_batched(more, cert, sigma, alpha)])
+    order = torch.argsort(F, descending=True)[: int(keep)]
+    out = _select(cand, order)
+    info["hard_violations"] = int((F[order] > 0).sum())
+    return out, info
 
 
 def train_certificate(
     cert: Certificate,
     sigma: StepWeights,
-    data: Rollouts,
+    data: Rollouts | None,
     cfg: TrainConfig,
     *,
+    sampler: Sampler | None = None,
     seed: int = 0,
     progress: bool = True,
     checkpoint: Path | None = None,
     resume: bool = False,
     desc: str = "certificate",
 ) -> TrainResult:
-    """Adam on mean ReLU(F) over mini-batches of ``data`` (eq:training_loss).
+    """Adam on mean ReLU(F) over mini-batches (eq:training_loss), recipe ``cfg.recipe``.
 
-    Per epoch: one pass over a seeded permutation of the rollouts. ReduceLROnPlateau steps on
-    the epoch's mean loss. With ``checkpoint``, the nets, optimiser, scheduler, permutation
-    generator and history are saved every ``cfg.checkpoint_every`` epochs and at the end;
-    ``resume=True`` continues from there.
+    ``paper``: one epoch is one pass over a seeded permutation of the fixed ``data``.
+    ``robust``: ``data`` is ignored; ``sampler(n, generator) -> Rollouts`` draws fresh
+    rollouts (from states outside the δ-ball) with a training generator seeded from ``seed``;
+    one epoch is one pass over the current draw plus the hard set (see :class:`TrainConfig`).
+    ReduceLROnPlateau steps on the epoch's mean loss. With ``checkpoint``, everything needed
+    to continue (nets, optimiser, scheduler, generators, current draw, hard set, history) is
+    saved every ``cfg.checkpoint_every`` epochs and at the end; ``resume=True`` continues
+    from there and gives the uninterrupted result.
     """
     from tqdm import tqdm
 
+    robust = cfg.recipe == "robust"
+    if cfg.recipe not in ("paper", "robust"):
+        raise ValueError(f"recipe must be 'paper' or 'robust', got {cfg.recipe!r}")
+    if robust and sampler is None:
+        raise ValueError("the robust recipe needs a sampler")
+    if not robust and data is None:
+        raise ValueError("the paper recipe needs the training rollouts")
+    alpha = cfg.train_alpha
     params = [p for p in (*cert.phi.parameters(), *sigma.parameters())]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(
         opt, factor=cfg.plateau_factor, patience=cfg.plateau_patience
     )
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # mini-batch permutations
+    gen_data = torch.Generator().manual_seed(10_007 * (seed + 1))  # robust: fresh states, pools
+    hard: Rollouts | None = None
+    shape_key = list(data.obs.shape[:2]) if data is not None else None
     result = TrainResult()
     start = 0
     if resume and checkpoint is not None and Path(checkpoint).is_file():
         ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-        shape = list(ck.get("data_shape", data.obs.shape[:2]))
-        if shape != list(data.obs.shape[:2]) or int(ck["epoch"]) > cfg.epochs:
+        want = {"recipe": ck.get("recipe", "paper"), "shape": ck.get("data_shape", shape_key)}
+        if (
+            want["recipe"] != cfg.recipe
+            or int(ck["epoch"]) > cfg.epochs
+            or (not robust and want["shape"] != shape_key)
+        ):
+            shape = want["shape"] or [0, 0]
+            mine = f"{data.obs.shape[0]} of M={data.M}" if data is not None else "fresh draws"
             raise UserError(
-                f"checkpoint is for {shape[0]} rollouts of M={shape[1] - 1} at epoch {ck['epoch']}; "
-                f"this run has {data.obs.shape[0]} of M={data.M} and epochs={cfg.epochs} "
-                "(remove the checkpoint or match the spec)",
+                f"checkpoint is for recipe {want['recipe']} with {shape[0]} rollouts of "
+                f"M={shape[1] - 1} at epoch {ck['epoch']}; this run has recipe {cfg.recipe}, "
+                f"{mine} and epochs={cfg.epochs} (remove the checkpoint or match the spec)",
                 where=str(checkpoint),
             )
         cert.phi.load_state_dict(ck["phi"])
@@ -297,41 +433,69 @@ def train_certificate(
         sched.load_state_dict(ck["sched"])
         gen.set_state(ck["gen"])
         result.history = list(ck["history"])
+        result.mining = list(ck.get("mining", []))
         result.train_s = float(ck["train_s"])
         start = result.resumed_from = int(ck["epoch"])
-    N = data.obs.shape[0]
+        if robust:
+            gen_data.set_state(ck["gen_data"])
+            dev = cert.obs_eq.device
+            data = Rollouts(*(t.to(dev) for t in ck["data"]))
+            hard = Rollouts(*(t.to(dev) for t in ck["hard"])) if ck["hard"] is not None else None
     t0 = time.perf_counter() - result.train_s
 
     def save(epoch: int) -> None:
         if checkpoint is None:
             return
         tmp = Path(str(checkpoint) + ".tmp")
-        torch.save(
-            {
-                "phi": cert.phi.state_dict(),
-                "sigma": sigma.state_dict(),
-                "opt": opt.state_dict(),
-                "sched": sched.state_dict(),
-                "gen": gen.get_state(),
-                "history": result.history,
-                "train_s": time.perf_counter() - t0,
-                "epoch": epoch,
-                "data_shape": list(data.obs.shape[:2]),
-            },
-            tmp,
-        )
+        blob = {
+            "phi": cert.phi.state_dict(),
+            "sigma": sigma.state_dict(),
+            "opt": opt.state_dict(),
+            "sched": sched.state_dict(),
+            "gen": gen.get_state(),
+            "history": result.history,
+            "mining": result.mining,
+            "train_s": time.perf_counter() - t0,
+            "epoch": epoch,
+            "recipe": cfg.recipe,
+            "data_shape": shape_key,
+        }
+        if robust:
+            blob["gen_data"] = gen_data.get_state()
+            blob["data"] = (data.obs.cpu(), data.J.cpu(), data.x0.cpu())
+            blob["hard"] = (hard.obs.cpu(), hard.J.cpu(), hard.x0.cpu()) if hard else None
+        torch.save(blob, tmp)
         tmp.replace(checkpoint)
 
     bar = tqdm(
         range(start, cfg.epochs), desc=desc, disable=not progress, initial=start, total=cfg.epochs
     )
     for epoch in bar:
-        perm = torch.randperm(N, generator=gen).to(data.obs.device)
+        if robust:
+            if data is None or epoch % max(cfg.resample_every, 1) == 0:
+                data = sampler(cfg.n_train, gen_data)
+            if cfg.mine_every > 0 and cfg.mine_keep > 0 and epoch % cfg.mine_every == 0:
+                pool = sampler(cfg.mine_pool, gen_data)
+                extra = None
+                if cfg.mine_local > 0 and hard is not None and hasattr(sampler, "near"):
+                    with torch.no_grad():
+                        bad = residual_batched(hard, cert, sigma, alpha) > 0
+                    if bool(bad.any()):
+                        extra = sampler.near(
+                            hard.x0[bad], cfg.mine_local, cfg.mine_local_scale, gen_data
+                        )
+                hard, info = mine_hard_states(pool, hard, cert, sigma, alpha, cfg.mine_keep, extra)
+                result.mining.append({"epoch": epoch, **info})
+            epoch_data = cat_rollouts([data, hard]) if hard is not None else data
+        else:
+            epoch_data = data
+        N = epoch_data.obs.shape[0]
+        perm = torch.randperm(N, generator=gen).to(epoch_data.obs.device)
         total, count = 0.0, 0
         for s in range(0, N, cfg.batch_size):
             idx = perm[s : s + cfg.batch_size]
-            batch = Rollouts(data.obs[idx], data.J[idx], data.x0[idx])
-            loss = torch.relu(residual_on(batch, cert, sigma, cfg.alpha)).mean()
+            batch = _select(epoch_data, idx)
+            loss = torch.relu(residual_on(batch, cert, sigma, alpha)).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
@@ -341,7 +505,10 @@ def train_certificate(
         epoch_loss = total / max(count, 1)
         sched.step(epoch_loss)
         result.history.append(epoch_loss)
-        bar.set_postfix(loss=f"{epoch_loss:.3g}", lr=f"{opt.param_groups[0]['lr']:.2g}")
+        post = {"loss": f"{epoch_loss:.3g}", "lr": f"{opt.param_groups[0]['lr']:.2g}"}
+        if robust and result.mining:
+            post["pool_viol"] = result.mining[-1]["pool_violations"]
+        bar.set_postfix(post)
         if (epoch + 1) % cfg.checkpoint_every == 0:
             save(epoch + 1)
     result.epochs_done = cfg.epochs

@@ -4,8 +4,10 @@
 
 1. builds the system (``env``) and loads the policy π with its value function J;
 2. estimates the practical equilibrium from a rollout that starts at the upright state;
-3. samples ``train.n_train`` states outside the δ-ball, rolls π out M steps from each
-   (batched, once) and records J along the rollouts;
+3. recipe ``paper``: samples ``train.n_train`` states outside the δ-ball, rolls π out M steps
+   from each (batched, once) and records J along the rollouts; recipe ``robust`` (default):
+   fresh draws every ``resample_every`` epochs, a margin, and mined hard states
+   (:class:`lyapverify.rl.certificate.TrainConfig`), all from the training seed;
 4. trains φ and σ (eq:training_loss) for M and for the one-step baseline (``baseline_M``),
    or loads them (``certificate:``); checkpoints in the artifact folder (``--resume``);
 5. evaluates F on ``n_test`` fresh states outside the δ-ball (Table 1: ``satisfied_fraction``)
@@ -33,6 +35,7 @@ from lyapverify.rl import policies
 from lyapverify.rl.certificate import (
     Certificate,
     Rollouts,
+    StateSampler,
     StepWeights,
     TrainConfig,
     collect_rollouts,
@@ -396,6 +399,12 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
     out = ctx.artifact_dir()
     system = get_system(spec.system_name, spec.system_params).to(device=device, dtype=dtype)
     policy = load_policy(spec, system).to(device)
+    if spec.formal is not None and not policy.exportable:
+        raise SpecError(
+            "needs a torch policy and value (algo ppo or sac): the proof bounds their networks "
+            "inside the graph",
+            where="formal",
+        )
 
     # π and J run in float32 on their own device; states keep the spec's dtype
     Ms = [spec.M] + (
@@ -421,7 +430,8 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
     timing: dict[str, float] = {}
     parts: dict[int, tuple[Certificate, StepWeights]] = {}
     trains: dict[int, dict[str, Any]] = {}
-    if blob is None:
+    robust = spec.train.recipe == "robust"
+    if blob is None and not robust:  # paper: one fixed draw, rollouts of max(M) steps
         t0 = time.perf_counter()
         g = torch.Generator().manual_seed(seed)
         x_train = sample_states(system, spec.train.n_train, spec.delta, g, dtype).to(device)
@@ -434,24 +444,37 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         if blob is not None:
             cert.phi.load_state_dict(blob["certificates"][M]["phi"])
             sigma.load_state_dict(blob["certificates"][M]["sigma"])
-            trains[M] = {"loaded": str(spec.certificate)}
+            trains[M] = {"loaded": str(spec.certificate), "recipe": blob.get("recipe")}
         else:
-            data = Rollouts(full.obs[:, : M + 1], full.J[:, : M + 1], full.x0)
+            t = spec.train
             cfg = TrainConfig(
                 alpha=spec.alpha,
-                epochs=spec.train.epochs,
-                batch_size=spec.train.batch_size,
-                lr=spec.train.lr,
-                plateau_factor=spec.train.plateau_factor,
-                plateau_patience=spec.train.plateau_patience,
-                grad_clip=spec.train.grad_clip,
-                checkpoint_every=spec.train.checkpoint_every,
+                epochs=t.epochs,
+                batch_size=t.batch_size,
+                lr=t.lr,
+                plateau_factor=t.plateau_factor,
+                plateau_patience=t.plateau_patience,
+                grad_clip=t.grad_clip,
+                checkpoint_every=t.checkpoint_every,
+                recipe=t.recipe,
+                n_train=t.n_train,
+                margin=t.margin,
+                resample_every=t.resample_every,
+                mine_every=t.mine_every,
+                mine_pool=t.mine_pool,
+                mine_keep=t.mine_keep,
+                mine_local=t.mine_local,
+                mine_local_scale=t.mine_local_scale,
             )
+            data = None if robust else Rollouts(full.obs[:, : M + 1], full.J[:, : M + 1], full.x0)
             r = train_certificate(
                 cert,
                 sigma,
                 data,
                 cfg,
+                sampler=StateSampler(system, policy, M, spec.delta, dtype, device, spec.test_chunk)
+                if robust
+                else None,
                 seed=seed + k,
                 progress=ctx.progress,
                 checkpoint=out / f"checkpoint_M{M}.pt",
@@ -459,12 +482,28 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
                 desc=f"certificate M={M}",
             )
             trains[M] = {
+                "recipe": t.recipe,
                 "train_s": r.train_s,
                 "epochs": r.epochs_done,
                 "resumed_from_epoch": r.resumed_from,
                 "final_loss": r.history[-1] if r.history else None,
-                "n_train": spec.train.n_train,
+                "n_train": t.n_train,
             }
+            if robust:
+                trains[M].update(
+                    margin=t.margin,
+                    train_alpha=cfg.train_alpha,
+                    resample_every=t.resample_every,
+                    mine_every=t.mine_every,
+                    mine_pool=t.mine_pool,
+                    mine_keep=t.mine_keep,
+                    mine_local=t.mine_local,
+                    mine_local_scale=t.mine_local_scale,
+                    states_seen=t.n_train * len(range(0, t.epochs, t.resample_every))
+                    + t.mine_pool * len(r.mining),
+                    mining_last=r.mining[-1] if r.mining else None,
+                    mining=r.mining,
+                )
         cert.eval()
         sigma.eval()
         parts[M] = (cert, sigma)
@@ -481,6 +520,8 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         "J_eq": J_eq,
         "policy": policy.source,
         "seed": seed,
+        "recipe": spec.train.recipe if blob is None else blob.get("recipe"),
+        "margin": (spec.train.margin if robust else 0.0) if blob is None else blob.get("margin"),
     }
     cert_file = out / "certificate.pt"
     _save_certificate(cert_file, parts, meta)
@@ -521,6 +562,25 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
             out, spec, system.cpu(), policy, cert, sigma, observe(system, xs.to(device)).cpu()
         )
         system.to(device)
+    formal = None
+    if spec.formal is not None:
+        from lyapverify.rl.formal import formal_report
+
+        t0 = time.perf_counter()
+        formal = formal_report(
+            spec.formal,
+            system,
+            policy,
+            cert.float().cpu(),
+            sigma.float().cpu(),
+            spec.alpha,
+            spec.delta,
+            out,
+            seed=seed,
+            progress=ctx.progress,
+        )
+        system.to(device)
+        timing["formal_s"] = time.perf_counter() - t0
     main = results[spec.M]
     base = results.get(spec.baseline_M) if spec.baseline_M is not None else None
     report = {
@@ -528,6 +588,8 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         "claim": "sampled check (paper §5): F <= 0 at every one of n_test sampled states outside the "
         "delta-ball; not a formal proof",
         "env": spec.env,
+        "recipe": meta["recipe"],
+        "train_margin": meta["margin"],
         "dynamics": system.describe(),
         "observation": list(system.obs_names),
         "certificate_input": "observation (V, sigma and J all take obs)",
@@ -561,6 +623,7 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         "certificate_file": str(cert_file),
         "figures": figures,
         "exports": exports,
+        "formal": formal,
         "seed": seed,
         "device": str(device),
         "dtype": spec.dtype,

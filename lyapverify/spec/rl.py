@@ -16,14 +16,19 @@ policy and evaluate it (paper §5: Tables 1–2, Figures 3–5).
     beta: 0.01
     delta: 0.05                        # excluded ball around the origin (default 0.05; cartpole 0.5)
     baseline_M: 1                      # one-step baseline trained the same way (null: none)
-    train: {n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4,
-            plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3}
+    train: {recipe: robust,            # robust (default) | paper (Appendix D exactly)
+            n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4,
+            plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3,
+            margin: 0.01, resample_every: 1, mine_every: 10, mine_pool: 100000,
+            mine_keep: 2000}           # the last five: robust only
     certificate: null                  # a stored certificate (.pt) to evaluate instead of training
     n_test: 10000
     equilibrium: {steps: 1000, tail: 100}
     figures: true
     exports: true
     threads: 1                         # torch CPU threads (null: torch's default)
+    formal: null                       # or {budget_s: 600, method: crown-forward, min_width: 1.0e-4,
+                                       #     batch_size: 2048, presplit: 1024, check_samples: 20000}
     seed: 0
 
 Paths are relative to the spec file. Whether a policy file loads, and whether its
@@ -73,6 +78,13 @@ class PolicySpec(StrictModel):
 
 
 class TrainSpec(StrictModel):
+    """Training of φ and σ. ``recipe: paper`` is eq:training_loss over ``n_train`` fixed
+    rollouts (Appendix D exactly); ``recipe: robust`` (default) keeps Appendix D's loss and
+    optimiser but draws ``n_train`` fresh states every ``resample_every`` epochs, trains with
+    ReLU(F + margin·V) and mines the ``mine_keep`` worst of ``mine_pool`` fresh states every
+    ``mine_every`` epochs (all from the training seed, never the test seed)."""
+
+    recipe: Literal["paper", "robust"] = "robust"
     n_train: int = Field(20000, ge=1)
     epochs: int = Field(1000, ge=0)
     batch_size: int = Field(256, ge=1)
@@ -83,6 +95,47 @@ class TrainSpec(StrictModel):
     width: int = Field(64, ge=1)
     depth: int = Field(3, ge=1)
     checkpoint_every: int = Field(25, ge=1)
+    margin: NonNegativeFloat = 0.01
+    resample_every: int = Field(1, ge=1)
+    mine_every: int = Field(10, ge=0)
+    mine_pool: int = Field(100_000, ge=1)
+    mine_keep: int = Field(2000, ge=0)
+    mine_local: int = Field(4, ge=0)
+    mine_local_scale: PositiveFloat = 0.01
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainSpec:
+        if self.recipe == "paper":
+            for k in ROBUST_ONLY:
+                if k in self.model_fields_set:
+                    raise field_error(k, "only used with recipe: robust")
+        return self
+
+
+ROBUST_ONLY = (
+    "margin",
+    "resample_every",
+    "mine_every",
+    "mine_pool",
+    "mine_keep",
+    "mine_local",
+    "mine_local_scale",
+)
+
+
+class FormalSpec(StrictModel):
+    """Formal proof of F <= 0 (lyapverify.rl.formal): branch and bound on the exported M-step
+    graph (σ's softmax inside) over X minus the open box max_i |x_i| < delta."""
+
+    budget_s: PositiveFloat = 600.0
+    method: Literal["crown-forward", "crown", "alpha-crown", "ibp"] = "crown-forward"
+    batch_size: int = Field(2048, ge=1)
+    presplit: int = Field(1024, ge=1)
+    min_width: float = Field(1e-4, ge=0, lt=1)  # fraction of X's width per dimension
+    dtype: Literal["float32", "float64"] = "float32"
+    attack_interval: int = Field(8, ge=0)
+    check_samples: int = Field(20000, ge=0)  # re-simulated states inside the proven boxes
+    max_counterexamples: int = Field(100, ge=1)
 
 
 class EquilibriumSpec(StrictModel):
@@ -111,6 +164,7 @@ class RLCertifySpec(StrictModel):
     n_test: int = Field(10000, ge=1)
     test_chunk: int = Field(50000, ge=1)
     equilibrium: EquilibriumSpec = Field(default_factory=EquilibriumSpec)
+    formal: FormalSpec | None = None  # prove F <= 0 on the state space (beyond the paper)
     figures: bool = True
     exports: bool = True
     trajectories: int = Field(6, ge=1)  # initial states in Figure 3

@@ -18,7 +18,7 @@
     seed: 0
 
 Paths are relative to the spec file. Every section forbids unknown keys. ``verifier`` is
-owned by the branch-and-bound stage (``lyapverify/bab.py``, ``lyapverify/verify.py``):
+owned by the branch-and-bound stage (``lyapverify/bab.py``, ``lyapverify/verifier.py``):
 new verifier settings are added as fields of :class:`VerifierSpec`.
 Shape checks of ONNX files against the system happen when the problem is built
 (:func:`lyapverify.problem.problem_from_spec`), still before any work starts.

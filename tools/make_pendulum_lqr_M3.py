@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate the flagship pendulum models in ``models/pendulum_M3/`` (deterministic).
+"""Regenerate the LQR-based reference pendulum pair in ``models/pendulum_lqr_M3/`` (deterministic).
 
 A saturated linear state feedback ``u = clamp(-K x, -6, 6)`` and a quadratic certificate
 ``V = x^T P x`` for the M = 3, sigma = (0.3, 1.5, 1.2), alpha = 0.001 condition
@@ -18,7 +18,7 @@ A saturated linear state feedback ``u = clamp(-K x, -6, 6)`` and a quadratic cer
    (no counterexample), PGD 16384 starts x 200 steps x 3 restarts (none), ONNX files vs
    onnxruntime, and the Monte Carlo ROA volume (10^6 samples x 10 seeds).
 
-usage: python tools/make_pendulum_M3.py [--out models/pendulum_M3] [--quick]
+usage: python tools/make_pendulum_lqr_M3.py [--out models/pendulum_lqr_M3] [--quick]
 """
 
 from __future__ import annotations
@@ -275,7 +275,7 @@ def main(argv=None) -> int:
         },
         "roa": roa,
         "onnx_check": {"controller": chk_u, "lyapunov": chk_V},
-        "command": "python tools/make_pendulum_M3.py" + (" --quick" if args.quick else ""),
+        "command": "python tools/make_pendulum_lqr_M3.py" + (" --quick" if args.quick else ""),
         "seconds": time.perf_counter() - t0,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
