@@ -10,7 +10,7 @@ alpha: 0.02
 beta: 0.01
 delta: 0.5
 baseline_M: 1
-train: {n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4, plateau_factor: 0.5,
+train: {recipe: paper, n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4, plateau_factor: 0.5,
         plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3}
 n_test: 1000000
 seed: 0

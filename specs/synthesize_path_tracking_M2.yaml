@@ -21,7 +21,7 @@ train:
   time_limit: 1500
 certified: {batch_boxes: 512, init_box_size: 0.5, hard_share: 0.75, split: {max_boxes: 120000}}
 rho: {mode: fixed, value: 1.0, growth: 1.05, bisect: 3, max_probes: 8, target_step: 0.005}
-loop: {rounds: 6}
+loop: {rounds: 6, patience: 2}
 certify: {backend: auto, time_limit: 300}
 verifier: {method: crown, timeout: 900}
 roa: {samples: 1000000, trials: 10}

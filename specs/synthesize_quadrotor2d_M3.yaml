@@ -3,6 +3,9 @@
 # condition, by certified training on CROWN bounds of the unrolled condition.
 # `lyapverify run specs/synthesize_quadrotor2d_M3.yaml` trains, verifies and writes
 # models/quadrotor2d_M3/ and specs/quadrotor2d_M3.yaml.
+# Status (docs/synthesis.md): with these time limits no quadrotor pair was certified on the
+# 2-core CPU; the per-round verifier checks time out in 6-D. train.local keeps the
+# linearisation at x* contracting (the first runs failed at the origin box).
 task: synthesize
 system: {name: quadrotor2d}
 condition: {M: 3, sigma: [1.0, 1.0, 1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
@@ -18,17 +21,18 @@ train:
   lr_decay: 0.7
   lr_decay_every: 300
   batch: 2048
-  size: {target: 0.05, weight: 1.0, samples: 16384}
-  time_limit: 2400
+  size: {target: 0.04, weight: 1.0, samples: 16384}
+  local: {weight: 1000.0, mode: linear, points: 16, radius: [1.0, 4.0]}
+  time_limit: 1200
 certified:
   batch_boxes: 2048
   init_box_size: [0.375, 0.375, 0.785, 2.0, 2.0, 1.5]
   hard_share: 0.75
   split: {max_boxes: 300000}
 rho: {mode: fixed, value: 1.0, growth: 1.05, bisect: 3, max_probes: 8, target_step: 0.002}
-loop: {rounds: 6}
-certify: {backend: auto, time_limit: 600}
-verifier: {method: crown, timeout: 3600}
+loop: {rounds: 4}
+certify: {backend: auto, time_limit: 240}
+verifier: {method: crown, timeout: 900}
 roa: {samples: 1000000, trials: 10, plot: false}
 output: {dir: ../models/quadrotor2d_M3, verify_spec: quadrotor2d_M3.yaml}
 seed: 0

@@ -138,3 +138,82 @@ def test_plain_forward_mode_is_sound(monkeypatch):
     c = torch.tensor([[0.5, 1.0], [-2.0, 3.0]], dtype=torch.float64)
     with torch.no_grad():
         check_sound(bg, c - 0.01, c + 0.01, method="crown-forward", rtol=1e-9, atol=1e-9)
+
+
+def _contained(module, bg, lo, hi, dtype, n=400, seed=0):
+    """lb <= module(x) <= ub at ``n`` uniform points of every box, evaluated by torch itself."""
+    res = bg.bound(lo, hi, method="crown-forward")
+    g = torch.Generator().manual_seed(seed)
+    B, d = lo.shape
+    x = lo[:, None] + (hi - lo)[:, None] * torch.rand(B, n, d, generator=g, dtype=dtype)
+    with torch.no_grad():
+        y = module(x.reshape(B * n, d)).reshape(B, n, -1)
+    tol = (2e-4 if dtype == torch.float32 else 1e-9) * (1 + y.abs())
+    assert bool((res.lb[:, None] <= y + tol).all()), float((res.lb[:, None] - y).max())
+    assert bool((res.ub[:, None] >= y - tol).all()), float((y - res.ub[:, None]).max())
+    return res
+
+
+@pytest.mark.parametrize(
+    "atoms",
+    [
+        ["softmax", "relu", "softmax", "tanh"],
+        ["leaky", "softmax", "abs", "softmax", "product"],
+        ["sin", "softmax", "square", "clamp"],
+        ["relu", "cos", "leaky", "softmax", "relu", "abs"],
+    ],
+)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fixed_graphs_with_softmax_contain_random_points(atoms, dtype):
+    """Sampled containment on fixed graphs that all hold a softmax, random boxes of random
+    widths (from tiny to a third of the input range), points evaluated by torch."""
+    net = DeepNet(atoms, seed=len(atoms)).to(dtype)
+    bg = BoundedGraph(net, input_shapes=(2,), dtype=dtype)
+    g = torch.Generator().manual_seed(7)
+    c = 4 * torch.rand(24, 2, generator=g, dtype=dtype) - 2
+    w = torch.logspace(-3, -0.5, 24, dtype=dtype)[:, None] * torch.rand(
+        24, 2, generator=g, dtype=dtype
+    )
+    _contained(net, bg, c - w, c + w, dtype)
+
+
+class SaturatedSoftmaxWeights(torch.nn.Module):
+    """σ = M softmax(z) written as in :meth:`lyapverify.rl.formal.FormalCondition.step_weights`
+    (a ReLU max tree, then exp(z − max)), with logits spread over hundreds (trained σ nets),
+    times a positive V-like term: the shape of the formal RL graph's F."""
+
+    def __init__(self, M: int = 5):
+        super().__init__()
+        torch.manual_seed(3)
+        self.net = torch.nn.Sequential(
+            torch.nn.Linear(2, 16), torch.nn.LeakyReLU(0.01), torch.nn.Linear(16, M)
+        )
+        with torch.no_grad():
+            self.net[-1].weight.mul_(60.0)
+        self.M = M
+
+    def forward(self, x):
+        z = self.net(x)
+        cols = [z[:, i : i + 1] for i in range(z.shape[1])]
+        while len(cols) > 1:
+            nxt = [b + torch.relu(a - b) for a, b in zip(cols[0::2], cols[1::2], strict=False)]
+            if len(cols) % 2:
+                nxt.append(cols[-1])
+            cols = nxt
+        e = torch.exp(z - cols[0])
+        s = self.M * e / e.sum(dim=1, keepdim=True)
+        V = (x * x).sum(dim=1, keepdim=True) + torch.abs(x[:, :1])
+        return torch.cat([s, (s * V).sum(dim=1, keepdim=True) / self.M - 0.98 * V], dim=1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_saturated_softmax_weights_contain_random_points(dtype):
+    net = SaturatedSoftmaxWeights().to(dtype)
+    bg = BoundedGraph(net, input_shapes=(2,), dtype=dtype)
+    g = torch.Generator().manual_seed(11)
+    c = 6 * torch.rand(32, 2, generator=g, dtype=dtype) - 3
+    w = torch.logspace(-4, -1, 32, dtype=dtype)[:, None] * torch.ones(32, 2, dtype=dtype)
+    res = _contained(net, bg, c - w, c + w, dtype)
+    # finite despite logit spreads of hundreds (no exp overflow), and the tiny boxes tight
+    assert bool(torch.isfinite(res.lb).all() and torch.isfinite(res.ub).all())
+    assert float((res.ub - res.lb).detach()[:4].max()) < 0.1

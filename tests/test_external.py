@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from conftest import EXTERNAL_CASES, SHARED
 
+from lyapverify.spec.verify import case_dir_spec
 from lyapverify.verifier import verify
 
 SLOW_CASES = {  # the path-tracking graphs take a few seconds each: run with -m slow
@@ -21,22 +22,8 @@ SLOW_CASES = {  # the path-tracking graphs take a few seconds each: run with -m 
 
 
 def external_spec(case_dir: Path, M: int = 1, sigma=None, rho=None) -> str:
-    c = json.loads((case_dir / "case.json").read_text())
-    sigma = sigma or [1.0] * M
-    rho = c["rho"] if rho is None else rho
-    return (
-        "task: verify\n"
-        f"system: {{onnx: {case_dir / 'dynamics.onnx'}, x_eq: {c['x_equilibrium']}, "
-        f"u_eq: {c['u_equilibrium']}, u_lower: {c['u_lower']}, u_upper: {c['u_upper']}}}\n"
-        f"domain: {{lower: {c['box_lower']}, upper: {c['box_upper']}}}\n"
-        f"controller: {{onnx: {case_dir / 'controller.onnx'}}}\n"
-        f"lyapunov: {{onnx: {case_dir / 'lyapunov.onnx'}}}\n"
-        f"condition: {{M: {M}, sigma: {sigma}, alpha: {c['kappa']!r}, "
-        f"origin_box: {c['origin_hole_half_width']!r}, tolerance: 1.0e-6}}\n"
-        f"rho: {float(rho)!r}\n"
-        "verifier: {timeout: 300}\n"
-        "roa: {samples: 100000, trials: 2, plot: false}\n"
-    )
+    extra = "verifier: {timeout: 300}\nroa: {samples: 100000, trials: 2, plot: false}\n"
+    return case_dir_spec(case_dir, M, sigma, rho, extra)
 
 
 def reference_module(shared: Path):

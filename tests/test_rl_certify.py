@@ -22,7 +22,7 @@ task: rl-certify
 env: pendulum
 policy: {policy}
 M: 3
-train: {{n_train: 256, epochs: 2, batch_size: 128, mine_every: 1, mine_pool: 2000, mine_keep: 64}}
+train: {{recipe: robust, n_train: 256, epochs: 2, batch_size: 128, mine_every: 1, mine_pool: 2000, mine_keep: 64}}
 n_test: 300
 equilibrium: {{steps: 200, tail: 20}}
 figure_grid: 15
@@ -207,10 +207,12 @@ def test_M_below_one(tmp_path, capsys, ppo_policy):
 
 def test_paper_recipe_rejects_robust_fields(tmp_path, capsys, ppo_policy):
     spec = _spec(tmp_path, f"{{algo: ppo, file: {ppo_policy}}}")
-    spec.write_text(spec.read_text().replace("train: {", "train: {recipe: paper, margin: 0.05, "))
-    assert main(["run", str(spec), "--no-progress"]) == 2
-    err = _one_line_error(capsys)
-    assert "train.margin" in err and "recipe: robust" in err
+    text = spec.read_text()
+    for recipe in ("recipe: paper, ", ""):  # paper is the default recipe
+        spec.write_text(text.replace("recipe: robust, ", f"{recipe}margin: 0.05, "))
+        assert main(["run", str(spec), "--no-progress"]) == 2
+        err = _one_line_error(capsys)
+        assert "train.margin" in err and "recipe: robust" in err
 
 
 def test_formal_needs_a_torch_policy(tmp_path, capsys, ppo_policy):
@@ -252,8 +254,8 @@ def test_shipped_certificate_evaluates_without_training(tmp_path, name, algo):
     out = tmp_path / "r.json"
     main(["run", str(spec), "--json", str(out), "--no-progress"])
     r = json.loads(out.read_text())
-    # the full-length runs measured 99.64% (PPO) and 99.97% (SAC) on 10,000 states, and the
-    # one-step baselines 88.6% / 92.6%: the stored multi-step certificate must stay far above
+    # the full-length runs measured 100.00% (PPO, robust recipe) and 99.97% (SAC, paper) on
+    # 10,000 states, the one-step baselines 92.35% / 92.6%: the stored M-step one stays above
     assert r["satisfied_fraction"] >= 0.99
     assert r["satisfied_fraction"] > r["baseline_satisfied_fraction"] + 0.03
     assert r["weight_bins"][-1] > 0.5  # weight concentrates at the end of the horizon

@@ -113,7 +113,7 @@ def test_region_size_and_l1_hand_computed():
     with torch.no_grad():
         lin.weight.copy_(torch.tensor([[1.0, -2.0]]))
         lin.bias.fill_(-0.5)
-    assert float(losses.l1_penalty([lin])) == pytest.approx(3.5)
+    assert float(losses.l1_penalty([lin]).detach()) == pytest.approx(3.5)
 
 
 def test_condition_terms_match_the_unrolled_graph():
@@ -361,6 +361,28 @@ def test_run_resume_continues(tmp_path):
     ]
 
 
+def test_local_loss_zero_for_lqr_and_positive_for_unstable_gain(tmp_path):
+    """train.local: relu(F / V) near x* is 0 for the LQR pair with its Lyapunov matrix and
+    > 0 (and independent of the radius scale) when the controller is switched off."""
+    from lyapverify.synthesis.runner import build
+
+    for mode in ("linear", "samples"):
+        d = _linear_spec(tmp_path, train={"local": {"weight": 1.0, "samples": 512, "mode": mode}})
+        _check_local_loss(build(_spec(d, tmp_path), seed=0))
+
+
+def _check_local_loss(syn) -> None:
+    assert float(syn.local_loss().detach()) == 0.0
+    with torch.no_grad():
+        for p in syn.controller.parameters():
+            p.zero_()  # u = u* = 0: the open loop A2 is unstable
+    a = float(syn.local_loss().detach())
+    assert a > 1e-3
+    syn.hole *= 0.1  # F and V are both quadratic in x for a linear loop: same ratio
+    b = float(syn.local_loss().detach())
+    assert abs(a - b) < 0.1 * a
+
+
 # --------------------------------------------------------------------------------------
 # bad spec inputs: one line naming the field
 # --------------------------------------------------------------------------------------
@@ -380,6 +402,7 @@ def test_run_resume_continues(tmp_path):
         ({"domain": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}}, "domain.lower"),
         ({"bogus": 1}, "bogus"),
         ({"train": {"size": {"target": 1.5}}}, "train.size.target"),
+        ({"train": {"local": {"radius": [4.0, 1.0]}}}, "train.local.radius"),
     ],
 )
 def test_bad_spec_inputs_name_the_field(tmp_path, over, field):

@@ -48,21 +48,10 @@ def shared_dir() -> Path | None:
 
 def external_spec(case_dir: Path, M: int = 1, sigma=None, rho=None, extra: str = "") -> str:
     """The verify spec of an external case (paths point into ``case_dir``)."""
-    c = json.loads((case_dir / "case.json").read_text())
-    sigma = sigma or [1.0] * M
-    rho = c["rho"] if rho is None else rho
-    return (
-        "task: verify\n"
-        f"system: {{onnx: {case_dir / 'dynamics.onnx'}, x_eq: {c['x_equilibrium']}, "
-        f"u_eq: {c['u_equilibrium']}, u_lower: {c['u_lower']}, u_upper: {c['u_upper']}}}\n"
-        f"domain: {{lower: {c['box_lower']}, upper: {c['box_upper']}}}\n"
-        f"controller: {{onnx: {case_dir / 'controller.onnx'}}}\n"
-        f"lyapunov: {{onnx: {case_dir / 'lyapunov.onnx'}}}\n"
-        f"condition: {{M: {M}, sigma: {sigma}, alpha: {c['kappa']!r}, "
-        f"origin_box: {c['origin_hole_half_width']!r}, tolerance: 1.0e-6}}\n"
-        f"rho: {float(rho)!r}\n"
-        "roa: {samples: 100000, trials: 1, plot: false}\n" + extra
-    )
+    from lyapverify.spec.verify import case_dir_spec
+
+    roa = "roa: {samples: 100000, trials: 1, plot: false}\n"
+    return case_dir_spec(case_dir, M, sigma, rho, roa + extra)
 
 
 def jobs(ext: Path, names: list[str] | None):

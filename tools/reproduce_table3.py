@@ -81,7 +81,7 @@ def train_seeds(system: str, M: int, seeds: int, timeout: float | None) -> dict:
         model = loaded.model.model_copy(
             update={
                 "output": loaded.model.output.model_copy(
-                    update={"dir": out / "models", "verify_spec": out / "verify.yaml"}
+                    update={"dir": out / "trained", "verify_spec": out / "trained" / "verify.yaml"}
                 )
             }
         )

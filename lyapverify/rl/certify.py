@@ -4,8 +4,8 @@
 
 1. builds the system (``env``) and loads the policy π with its value function J;
 2. estimates the practical equilibrium from a rollout that starts at the upright state;
-3. recipe ``paper``: samples ``train.n_train`` states outside the δ-ball, rolls π out M steps
-   from each (batched, once) and records J along the rollouts; recipe ``robust`` (default):
+3. recipe ``paper`` (default): samples ``train.n_train`` states outside the δ-ball, rolls π out M steps
+   from each (batched, once) and records J along the rollouts; recipe ``robust``:
    fresh draws every ``resample_every`` epochs, a margin, and mined hard states
    (:class:`lyapverify.rl.certificate.TrainConfig`), all from the training seed;
 4. trains φ and σ (eq:training_loss) for M and for the one-step baseline (``baseline_M``),

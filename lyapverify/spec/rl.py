@@ -16,11 +16,11 @@ policy and evaluate it (paper §5: Tables 1–2, Figures 3–5).
     beta: 0.01
     delta: 0.05                        # excluded ball around the origin (default 0.05; cartpole 0.5)
     baseline_M: 1                      # one-step baseline trained the same way (null: none)
-    train: {recipe: robust,            # robust (default) | paper (Appendix D exactly)
+    train: {recipe: paper,             # paper (default: Appendix D exactly) | robust
             n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4,
-            plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3,
-            margin: 0.01, resample_every: 1, mine_every: 10, mine_pool: 100000,
-            mine_keep: 2000}           # the last five: robust only
+            plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3}
+    # recipe: robust adds margin: 0.01, resample_every: 1, mine_every: 10, mine_pool: 100000,
+    #   mine_keep: 2000, mine_local: 4, mine_local_scale: 0.01 (robust only)
     certificate: null                  # a stored certificate (.pt) to evaluate instead of training
     n_test: 10000
     equilibrium: {steps: 1000, tail: 100}
@@ -78,13 +78,13 @@ class PolicySpec(StrictModel):
 
 
 class TrainSpec(StrictModel):
-    """Training of φ and σ. ``recipe: paper`` is eq:training_loss over ``n_train`` fixed
-    rollouts (Appendix D exactly); ``recipe: robust`` (default) keeps Appendix D's loss and
+    """Training of φ and σ. ``recipe: paper`` (default) is eq:training_loss over ``n_train``
+    fixed rollouts (Appendix D exactly); ``recipe: robust`` keeps Appendix D's loss and
     optimiser but draws ``n_train`` fresh states every ``resample_every`` epochs, trains with
     ReLU(F + margin·V) and mines the ``mine_keep`` worst of ``mine_pool`` fresh states every
     ``mine_every`` epochs (all from the training seed, never the test seed)."""
 
-    recipe: Literal["paper", "robust"] = "robust"
+    recipe: Literal["paper", "robust"] = "paper"
     n_train: int = Field(20000, ge=1)
     epochs: int = Field(1000, ge=0)
     batch_size: int = Field(256, ge=1)

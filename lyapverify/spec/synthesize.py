@@ -16,6 +16,7 @@ certificate (paper §6), verify them, and write the models.
       steps: 2000                            # first round; later rounds: retrain_steps
       lr: 0.005
       size: {target: 0.95}                   # explicit target fraction of X inside {V <= rho}
+      local: {weight: 0.0}                   # scale-free decrease near x* (LocalSpec)
     certified: {batch_boxes: 512, init_box_size: 1.5, split: {max_boxes: 100000}}
     rho: {mode: fixed, value: 1.0}           # or mode: boundary (Yang et al.'s multiplier)
     loop: {rounds: 4}                        # train -> verify -> add counterexamples -> grow rho
@@ -169,6 +170,37 @@ class SizeSpec(StrictModel):
         return _positive_int(v)
 
 
+class LocalSpec(StrictModel):
+    """Scale-free decrease near x*. F and V both shrink like |x - x*|^2 there, so the
+    absolute eq:stability_loss vanishes while the verifier still needs F < 0 at the hole's
+    edge. ``linear`` (quadratic V = x^T P x only): ``weight * sum relu(eig(C^-1 G C^-T))``
+    with ``G = (1/M) sum_i sigma_i (A^i)^T P A^i - (1 - alpha) P``, A the closed loop's
+    Jacobian at each of ``points`` states near x* (its linear piece), P = C C^T (the
+    linearisation of max F/V), averaged over the states; ``samples``: ``weight * mean
+    relu(F(x) / V(x))`` on ``samples`` states with ``max_i |x_i - x*_i|`` uniform in
+    ``radius`` x origin_box, drawn afresh each step; ``auto``: linear when V is quadratic.
+    Training alpha throughout."""
+
+    weight: NonNegativeFloat = 0.0
+    mode: Literal["auto", "linear", "samples"] = "auto"
+    samples: int = 2048
+    points: int = 16  # linear: states near x* whose Jacobians are used
+    radius: tuple[PositiveFloat, PositiveFloat] = (1.0, 4.0)
+
+    @field_validator("samples", "points")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+    @model_validator(mode="after")
+    def _check(self) -> LocalSpec:
+        if self.radius[1] < self.radius[0]:
+            raise field_error(
+                "radius", f"expected [low, high] with low <= high, got {list(self.radius)}"
+            )
+        return self
+
+
 class TrainSpec(StrictModel):
     method: Literal["certified", "pgd"] = "certified"
     steps: int = 2000  # first round
@@ -186,6 +218,7 @@ class TrainSpec(StrictModel):
     pgd: PGDSpec = Field(default_factory=PGDSpec)
     region: RegionSpec = Field(default_factory=RegionSpec)
     size: SizeSpec = Field(default_factory=SizeSpec)
+    local: LocalSpec = Field(default_factory=LocalSpec)
     checkpoint_every: int = 100
     consolidate_steps: int = Field(100, ge=0)  # after each round: steps on the open boxes only
     time_limit: PositiveFloat | None = None  # seconds of training over all rounds

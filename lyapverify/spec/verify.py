@@ -339,3 +339,35 @@ class VerifySpec(StrictModel):
     def rho_value(self) -> float | None:
         """The given rho, or None for ``auto``."""
         return None if self.rho == "auto" else float(self.rho)
+
+
+def case_dir_spec(
+    case_dir: Any,
+    M: int = 1,
+    sigma: list[float] | None = None,
+    rho: float | None = None,
+    extra: str = "",
+) -> str:
+    """The YAML text of a ``verify`` spec for a case directory in the exchange layout of
+    ``../shared/external`` (``case.json`` + ``dynamics.onnx``, ``controller.onnx``,
+    ``lyapunov.onnx``), e.g. a pair trained by another group. The paths point into
+    ``case_dir``; tolerance 1e-6 as alpha-beta-CROWN uses; ``extra`` is appended verbatim
+    (more top-level keys, e.g. ``"verifier: {timeout: 300}\\n"``)."""
+    import json
+    from pathlib import Path
+
+    d = Path(case_dir)
+    c = json.loads((d / "case.json").read_text())
+    sigma = sigma or [1.0] * M
+    rho = c["rho"] if rho is None else rho
+    return (
+        "task: verify\n"
+        f"system: {{onnx: {d / 'dynamics.onnx'}, x_eq: {c['x_equilibrium']}, "
+        f"u_eq: {c['u_equilibrium']}, u_lower: {c['u_lower']}, u_upper: {c['u_upper']}}}\n"
+        f"domain: {{lower: {c['box_lower']}, upper: {c['box_upper']}}}\n"
+        f"controller: {{onnx: {d / 'controller.onnx'}}}\n"
+        f"lyapunov: {{onnx: {d / 'lyapunov.onnx'}}}\n"
+        f"condition: {{M: {M}, sigma: {sigma}, alpha: {c['kappa']!r}, "
+        f"origin_box: {c['origin_hole_half_width']!r}, tolerance: 1.0e-6}}\n"
+        f"rho: {float(rho)!r}\n" + extra
+    )

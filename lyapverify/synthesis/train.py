@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from lyapverify.attack import find_counterexamples
+from lyapverify.certificate import closed_loop_step
 from lyapverify.synthesis import losses
 from lyapverify.synthesis.boxes import Partition, initial_partition
 from lyapverify.synthesis.certify import choose_split_dims
@@ -190,6 +191,61 @@ class Synthesizer:
         )
         return losses.stability_loss(F, H, V, rho, self.spec.train.c0).mean()
 
+    def local_loss(self) -> torch.Tensor:
+        """Decrease near x* (``train.local``; see LocalSpec): linearised or sampled."""
+        lc = self.spec.train.local
+        quad = hasattr(self.lyapunov, "Q")
+        if lc.mode == "linear" or (lc.mode == "auto" and quad):
+            if not quad:
+                raise ValueError("train.local.mode linear needs a quadratic lyapunov")
+            return self._local_linear()
+        x = self._local_points(int(lc.samples))
+        F, _, V = losses.condition_terms(
+            self.system,
+            self.controller,
+            self.lyapunov,
+            x,
+            self.M,
+            self.sigma,
+            self.alpha_train,
+            self.lower,
+            self.upper,
+        )
+        return torch.relu(F / V.clamp_min(1e-30)).mean()
+
+    def _local_points(self, k: int) -> torch.Tensor:
+        """``[k, n]`` states with ``max_i |x_i - x*_i|`` uniform in ``radius`` x origin_box."""
+        lc = self.spec.train.local
+        n = self.lower.numel()
+        kw = {"generator": self.gen, "device": self.device, "dtype": self.dtype}
+        d = 2.0 * torch.rand(k, n, **kw) - 1.0
+        d = d / d.abs().amax(dim=1, keepdim=True).clamp_min(1e-12)  # max_i |d_i| = 1
+        lo, hi = (float(r) * max(self.hole, 1e-3) for r in lc.radius)
+        r = lo + (hi - lo) * torch.rand(k, 1, **kw)
+        return self.center.reshape(1, -1) + r * d
+
+    def _local_linear(self) -> torch.Tensor:
+        """``mean_k sum relu(eig(C^-1 G_k C^-T))``: eq:verifier_condition linearised at
+        ``train.local.points`` states near x* (a piecewise-linear controller can have a kink
+        through x*: each state gives the Jacobian A_k of its own linear piece)."""
+        lc = self.spec.train.local
+        x = self._local_points(int(lc.points)).requires_grad_(True)  # [K, n]
+        y = closed_loop_step(self.system, self.controller, x)  # [K, n]
+        rows = [
+            torch.autograd.grad(y[:, j].sum(), x, create_graph=True)[0] for j in range(y.shape[1])
+        ]
+        A = torch.stack(rows, dim=1)  # [K, n, n]: A[k, j, :] = d y_j / d x at x_k
+        P = self.lyapunov.Q()
+        G = -(1.0 - self.alpha_train) * P.expand_as(A)
+        Ai = torch.eye(A.shape[1], dtype=A.dtype, device=A.device).expand_as(A)
+        for i in range(self.M):
+            Ai = A @ Ai
+            G = G + (float(self.sigma[i]) / self.M) * (Ai.transpose(1, 2) @ P @ Ai)
+        C = torch.linalg.cholesky(P).expand_as(A)
+        S = torch.linalg.solve_triangular(C, G, upper=False)
+        S = torch.linalg.solve_triangular(C, S.transpose(1, 2), upper=False)  # C^-1 G C^-T
+        return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.transpose(1, 2)))).sum(1).mean()
+
     def _sample_boxes(self, k: int) -> torch.Tensor:
         N = len(self.partition)
         k = min(k, N)
@@ -235,6 +291,8 @@ class Synthesizer:
         if tr.c1 > 0:
             Vc = self.lyapunov(self.candidates).reshape(-1)
             terms["region"] = tr.c1 * losses.region_loss(Vc, rho) / Vc.numel()
+        if tr.local.weight > 0:
+            terms["local"] = tr.local.weight * self.local_loss()
         if tr.c2 > 0:
             terms["l1"] = tr.c2 * losses.l1_penalty([self.controller, self.lyapunov])
         idx = None

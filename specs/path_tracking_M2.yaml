@@ -1,0 +1,11 @@
+# Verify the jointly trained path_tracking pair (M = 2), written by
+# `lyapverify run synthesize_path_tracking_M2.yaml` (task synthesize); see ../models/path_tracking_M2/meta.json.
+task: verify
+system: {"name": "path_tracking"}
+controller: {onnx: ../models/path_tracking_M2/controller.onnx}
+lyapunov: {onnx: ../models/path_tracking_M2/lyapunov.onnx}
+condition: {M: 2, sigma: [0.4, 1.6], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
+rho: 0.296315
+verifier: {"method": "crown", "timeout": 900.0}
+roa: {"samples": 1000000, "trials": 10}
+seed: 0
