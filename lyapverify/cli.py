@@ -51,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--resume", action="store_true", help="continue an interrupted run from its checkpoint"
     )
-    run.add_argument("--no-progress", action="store_true", help="no progress bars (they are off anyway when stderr is not a terminal)")
+    run.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bars (they are off anyway when stderr is not a terminal)",
+    )
     from lyapverify.batch import add_arguments as add_batch_arguments
 
     batch = sub.add_parser("batch", help="run many specs on local workers or a Ray cluster")
