@@ -1099,51 +1099,13 @@ class BranchAndBound:
             )
         return found, mask
 
-    def _attack_all(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
-        """Continue mode: PGD in the worst boxes; all confirmed points and a ``[B]`` mask."""
+    def _pgd_in_boxes(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
+        """PGD in the ``attack_boxes`` worst open boxes. Returns ``(idx [k], x [k, n], v [k])``
+        (box indices, the best point found in each, its violation; > 0: a candidate), or
+        ``None`` when there is no box."""
         from lyapverify.attack import attack_boxes
 
         cfg = self.config
-        t0 = time.perf_counter()
-        mask = torch.zeros(len(boxes), dtype=torch.bool, device=boxes.lo.device)
-        k = min(int(cfg.attack_boxes), len(boxes))
-        if k == 0:
-            return [], mask
-        idx = torch.argsort(badness, descending=True)[:k]
-        cond = self._condition(rho)
-        dt = cond.lower.dtype
-        x, v = attack_boxes(
-            cond,
-            boxes.lo[idx].to(dt),
-            boxes.up[idx].to(dt),
-            steps=cfg.attack_steps,
-            restarts=cfg.attack_restarts,
-            tol=self.tol,
-            seed=cfg.seed + state.stats["iterations"],
-        )
-        state.stats["attacks"] += 1
-        found: list[dict[str, Any]] = []
-        hit = (v > 0).nonzero().reshape(-1)
-        if hit.numel() > 0:
-            sub = torch.zeros(k, dtype=torch.bool, device=mask.device)
-            found, sub = self._confirm_all(x, hit, rho, "PGD in a box", sub)
-            mask[idx[sub]] = True
-        state.stats["attack_s"] += time.perf_counter() - t0
-        return found, mask
-
-    def _confirm(self, x: torch.Tensor, rho: float, how: str) -> dict[str, Any] | None:
-        rc = self._recheck(x, rho)
-        first = rc.first()
-        if first is not None:
-            first["found_by"] = how
-            first["rho"] = float(rho)
-        return first
-
-    def _attack(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
-        from lyapverify.attack import attack_boxes
-
-        cfg = self.config
-        t0 = time.perf_counter()
         k = min(int(cfg.attack_boxes), len(boxes))
         if k == 0:
             return None
@@ -1160,6 +1122,39 @@ class BranchAndBound:
             seed=cfg.seed + state.stats["iterations"],
         )
         state.stats["attacks"] += 1
+        return idx, x, v
+
+    def _attack_all(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
+        """Continue mode: PGD in the worst boxes; all confirmed points and a ``[B]`` mask."""
+        t0 = time.perf_counter()
+        mask = torch.zeros(len(boxes), dtype=torch.bool, device=boxes.lo.device)
+        run = self._pgd_in_boxes(state, boxes, badness, rho)
+        if run is None:
+            return [], mask
+        idx, x, v = run
+        found: list[dict[str, Any]] = []
+        hit = (v > 0).nonzero().reshape(-1)
+        if hit.numel() > 0:
+            sub = torch.zeros(len(idx), dtype=torch.bool, device=mask.device)
+            found, sub = self._confirm_all(x, hit, rho, "PGD in a box", sub)
+            mask[idx[sub]] = True
+        state.stats["attack_s"] += time.perf_counter() - t0
+        return found, mask
+
+    def _confirm(self, x: torch.Tensor, rho: float, how: str) -> dict[str, Any] | None:
+        rc = self._recheck(x, rho)
+        first = rc.first()
+        if first is not None:
+            first["found_by"] = how
+            first["rho"] = float(rho)
+        return first
+
+    def _attack(self, state: BaBState, boxes: Boxes, badness: torch.Tensor, rho: float):
+        t0 = time.perf_counter()
+        run = self._pgd_in_boxes(state, boxes, badness, rho)
+        if run is None:
+            return None
+        _, x, v = run
         cex = None
         if bool((v > 0).any()):
             cex = self._confirm(x[v > 0], rho, "PGD in a box")

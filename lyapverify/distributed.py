@@ -726,7 +726,7 @@ def _finish(ctx: dict[str, Any], rho: float, p: dict[str, Any]) -> dict[str, Any
     import torch
 
     from lyapverify.attack import recheck_by_simulation
-    from lyapverify.verifier import VerifyResult, _statement, format_result
+    from lyapverify.verifier import VerifyResult, _precision, _statement, format_result
 
     spec, problem, graph, cfg = ctx["spec"], ctx["problem"], ctx["graph"], ctx["config"]
     m = p["merged"]
@@ -807,14 +807,7 @@ def _finish(ctx: dict[str, Any], rho: float, p: dict[str, Any]) -> dict[str, Any
         timing=timing,
         counterexample=cex,
         proven=_statement(problem, status, rho, cfg),
-        precision={
-            "bounds": cfg.dtype,
-            "float64_recheck": cfg.dtype == "float32",
-            "fp32_margin": cfg.fp32_margin,
-            "fp64_margin": cfg.fp64_margin,
-            "counterexamples": "float64 plain simulation",
-            "graph_weights": "float32 (the exported ONNX)",
-        },
+        precision=_precision(cfg),
         rho_search=None,
         falsifier=m.get("falsifier") or {},
         sampled_check=sampled,

@@ -431,14 +431,7 @@ def _verify_problem(
         "origin_box": problem.origin_box,
         "tolerance": problem.tolerance,
     }
-    precision = {
-        "bounds": cfg.dtype,
-        "float64_recheck": cfg.dtype == "float32",
-        "fp32_margin": cfg.fp32_margin,
-        "fp64_margin": cfg.fp64_margin,
-        "counterexamples": "float64 plain simulation",
-        "graph_weights": "float32 (the exported ONNX)",
-    }
+    precision = _precision(cfg)
     timing["verify_total_s"] = time.perf_counter() - t_start
     return VerifyResult(
         status=status,
@@ -609,6 +602,18 @@ def _search_rho(
 # --------------------------------------------------------------------------------------
 # what was proven, and the terminal table
 # --------------------------------------------------------------------------------------
+def _precision(cfg: Any) -> dict[str, Any]:
+    """The report's ``precision`` block: how the bounds and the counterexamples were computed."""
+    return {
+        "bounds": cfg.dtype,
+        "float64_recheck": cfg.dtype == "float32",
+        "fp32_margin": cfg.fp32_margin,
+        "fp64_margin": cfg.fp64_margin,
+        "counterexamples": "float64 plain simulation",
+        "graph_weights": "float32 (the exported ONNX)",
+    }
+
+
 def _statement(problem: Any, status: str, rho: float | None, cfg: Any) -> str:
     lo = [round(float(v), 12) for v in problem.lower.tolist()]
     up = [round(float(v), 12) for v in problem.upper.tolist()]

@@ -33,6 +33,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from lyapverify.attack import Recheck  # the float64 re-simulation record BaB reads
 from lyapverify.rl.certificate import Certificate, StepWeights, lyapunov_residual, observe
 from lyapverify.rl.policies import Policy
 from lyapverify.rl.train import rollout_states
@@ -141,33 +142,6 @@ class FormalCondition(nn.Module):
             acc = term if acc is None else acc + term
         neg_F = (1.0 - self.alpha) * V0 - acc / self.M  # −F, eq:lyapunov_residual
         return torch.cat([neg_F, V0 - self.rho], dim=1)
-
-
-@dataclass
-class Recheck:
-    """Float64 re-simulation (the fields :class:`lyapverify.attack.Recheck` has)."""
-
-    x: torch.Tensor
-    violation: torch.Tensor
-    confirmed: torch.Tensor
-    F: torch.Tensor
-    V: torch.Tensor
-    states: torch.Tensor
-    reasons: list[str]
-
-    def first(self) -> dict[str, Any] | None:
-        idx = torch.nonzero(self.confirmed).reshape(-1)
-        if idx.numel() == 0:
-            return None
-        i = int(idx[torch.argmax(self.violation[idx])])
-        return {
-            "x": self.x[i].tolist(),
-            "reason": self.reasons[i],
-            "V": float(self.V[i]),
-            "F": float(self.F[i]),
-            "violation": float(self.violation[i]),
-            "trajectory": self.states[i].tolist(),
-        }
 
 
 @dataclass
