@@ -42,7 +42,23 @@ class Pendulum(nn.Module):
         return torch.cat([th + self.dt * om, om + self.dt * acc], dim=1)
 
 
-class PendulumDecrease(nn.Module):
+class _MStepDecrease(nn.Module):
+    """``x [B, n] -> [F, x_{k+1..k+M}]`` (eq:verifier_condition with constant sigma); the
+    subclass supplies ``controller``, ``plant``, ``V``, ``M``, ``sigma``, ``alpha``, ``u_max``."""
+
+    def forward(self, x):
+        xs = []
+        xk = x
+        for _ in range(self.M):
+            u = torch.clamp(self.controller(xk), -self.u_max, self.u_max)
+            xk = self.plant(xk, u)
+            xs.append(xk)
+        F = sum(s * self.V(xi) for s, xi in zip(self.sigma, xs, strict=True)) / self.M
+        F = F - (1.0 - self.alpha) * self.V(x)
+        return torch.cat([F] + xs, dim=1)
+
+
+class PendulumDecrease(_MStepDecrease):
     """``x [B, 2] -> [F, x_{k+1}, ..., x_{k+M}]`` (``[B, 1 + 2M]``)."""
 
     def __init__(self, M=1, sigma=None, alpha=0.01, seed=0, u_max=6.0):
@@ -62,17 +78,6 @@ class PendulumDecrease(nn.Module):
     def V(self, x):
         return (self.phi(x) - self.phi(self.x0)).abs() + 0.01 * (x * x).sum(dim=1, keepdim=True)
 
-    def forward(self, x):
-        xs = []
-        xk = x
-        for _ in range(self.M):
-            u = torch.clamp(self.controller(xk), -self.u_max, self.u_max)
-            xk = self.plant(xk, u)
-            xs.append(xk)
-        F = sum(s * self.V(xi) for s, xi in zip(self.sigma, xs, strict=True)) / self.M
-        F = F - (1.0 - self.alpha) * self.V(x)
-        return torch.cat([F] + xs, dim=1)
-
 
 class PathTracking(nn.Module):
     """``(x [B, 2], u [B, 1]) -> x_next``; x = (d_e, theta_e), the external cases' formula."""
@@ -89,7 +94,7 @@ class PathTracking(nn.Module):
         return x + self.dt * torch.cat([dd, dth], dim=1)
 
 
-class PathTrackingQuadratic(nn.Module):
+class PathTrackingQuadratic(_MStepDecrease):
     """``x [B, 2] -> [F, x_{k+1..k+M}]`` with ``V = x^T P x``, P = 0.01 I + R^T R."""
 
     def __init__(self, M=1, sigma=None, alpha=0.01, seed=0, u_max=0.84):
@@ -108,17 +113,6 @@ class PathTrackingQuadratic(nn.Module):
 
     def V(self, x):
         return (x * (x @ self.P)).sum(dim=1, keepdim=True)
-
-    def forward(self, x):
-        xs = []
-        xk = x
-        for _ in range(self.M):
-            u = torch.clamp(self.controller(xk), -self.u_max, self.u_max)
-            xk = self.plant(xk, u)
-            xs.append(xk)
-        F = sum(s * self.V(xi) for s, xi in zip(self.sigma, xs, strict=True)) / self.M
-        F = F - (1.0 - self.alpha) * self.V(x)
-        return torch.cat([F] + xs, dim=1)
 
 
 class TanhBilinear(nn.Module):
