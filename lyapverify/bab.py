@@ -28,6 +28,12 @@ linear slack ``|lA_{s,i}| w_i / 2``. When the frontier is small each box is spli
 several dimensions at once (greedy on the score, halving a dimension's score when it is cut),
 and the root region is presplit, so that no bound call runs on a handful of boxes.
 
+Quadratic certificates (``quadratic: auto``): when V is a
+:class:`~lyapverify.nets.QuadraticLyapunov`, the boxes CROWN leaves open also get the
+exact-V bounds of :mod:`lyapverify.bounds.quadratic` on ``-F`` and ``V`` (the closed-loop
+states are relaxed, V's quadratic is kept exact; float64, float64's margin rule), which stay
+proportional to ``|x - x*|^2`` near the equilibrium where linear relaxations of V do not.
+
 Falsification: PGD before the search (the caller), the centre of every open box (one forward
 pass of the same graph, free), and :func:`lyapverify.attack.attack_boxes` on the worst open
 boxes every ``attack_interval`` iterations. A candidate counts only after
@@ -116,6 +122,7 @@ class BaBConfig:
     on_counterexample: str = "stop"  # stop | continue (map proven / falsified / undecided)
     min_width: float = 0.0  # set aside open boxes no wider than this fraction of X (0: never)
     max_counterexamples: int = 100  # continue mode: confirmed counterexamples kept
+    quadratic: str = "auto"  # auto: exact-V bounds when V is quadratic (bounds/quadratic.py) | off
 
     @classmethod
     def from_spec(cls, v: Any, seed: int = 0) -> BaBConfig:
@@ -218,6 +225,48 @@ class ConditionGraph:
                 f"bound engine and onnxruntime disagree on the exported condition graph "
                 f"(max column-scaled error {err:.3g})"
             )
+
+    def quadratic(self, method: str = "crown"):
+        """:class:`lyapverify.bounds.quadratic.QuadraticDecrease` when V is a
+        :class:`lyapverify.nets.QuadraticLyapunov` (else None), built once.
+
+        Its states graph ``x -> x_{k+1..k+M}`` is exported and checked against onnxruntime
+        like the condition graph; ``Q = eps I + R^T R`` is formed in float64 from V's weights.
+        """
+        if getattr(self, "_quadratic", False) is not False:
+            return self._quadratic
+        from lyapverify.nets import QuadraticLyapunov
+
+        self._quadratic = None
+        from lyapverify.problem import VerificationProblem
+
+        # only eq:verifier_condition itself (not e.g. the RL condition with sigma(x))
+        standard = isinstance(self.problem, VerificationProblem)
+        V = self.problem.lyapunov if standard else None
+        if isinstance(V, QuadraticLyapunov):
+            from lyapverify.bounds.quadratic import QuadraticDecrease
+            from lyapverify.export import check_onnx, to_onnx
+            from lyapverify.unroll import UnrolledStates
+
+            p32 = self.problem.to(device="cpu", dtype=torch.float32)
+            states = UnrolledStates(p32.system, p32.controller, p32.M).eval()
+            g = torch.Generator().manual_seed(1)
+            lo, up = p32.lower, p32.upper
+            x = lo + (up - lo) * torch.rand(512, self.n, generator=g)
+            model = to_onnx(states, x[:8], None, input_names=["x"], output_names=["y"])
+            self.check["states_graph"] = check_onnx(model, states, x)
+            bg = self._BoundedGraph(model, dtype=torch.float64, device=self.device)
+            R = V.R.detach().double()
+            Q = float(V.eps) * torch.eye(R.shape[1], dtype=torch.float64) + R.T @ R
+            self._quadratic = QuadraticDecrease(
+                bg,
+                Q.to(self.device),
+                V.x_eq.detach().double().reshape(-1).to(self.device),
+                self.problem.sigma,
+                self.problem.alpha,
+                method="crown" if method == "ibp" else method,
+            )
+        return self._quadratic
 
     def graph(self, dtype: torch.dtype):
         """The :class:`BoundedGraph` in ``dtype`` (built once from the ONNX model)."""
@@ -713,6 +762,9 @@ class BranchAndBound:
         self.domain_scale = float(torch.maximum(graph.lower64.abs(), graph.upper64.abs()).max())
         self._attack_cond: dict[float, Any] = {}
         self._attack_problem = None
+        self.quad = None
+        if self.config.quadratic == "auto" and self.config.method != "ibp":
+            self.quad = graph.quadratic(self.config.method)
 
     # -- one level ----------------------------------------------------------------------
     def run(
@@ -862,6 +914,27 @@ class BranchAndBound:
         boxes.lb = torch.where(take, lb_new, boxes.lb)
         boxes.scale = torch.where(take, S_new, boxes.scale)
 
+    def _quadratic_pass(self, state: BaBState, boxes: Boxes, idx: torch.Tensor, dtype) -> None:
+        """Raise ``lb`` of the decrease row and the level row of ``boxes[idx]`` (in place) by
+        the exact-V bounds (:mod:`lyapverify.bounds.quadratic`, float64).
+
+        Their float rule is float64's: the stored scale is ``S * fp64_margin / tau(dtype)`` so
+        that :func:`margins` subtracts ``fp64_margin * S``.
+        """
+        t0 = time.perf_counter()
+        q = self.quad.bound(boxes.lo[idx], boxes.up[idx])
+        state.stats["quadratic_domains"] = state.stats.get("quadratic_domains", 0) + len(idx)
+        self._bound_s += time.perf_counter() - t0
+        ratio = float(self.config.fp64_margin) / max(_tau(dtype, self.config), 1e-300)
+        k = self.graph.level_index
+        for row, new in ((0, q.neg_F_lb), (k, q.V_lb - self.graph.rho_graph)):
+            new = new.to(boxes.lb.dtype)
+            old = boxes.lb[idx, row]
+            take = new > old
+            boxes.lb[idx, row] = torch.where(take, new, old)
+            S = q.scale.to(boxes.scale.dtype) + (abs(self.graph.rho_graph) if row == k else 0.0)
+            boxes.scale[idx, row] = torch.where(take, S * ratio, boxes.scale[idx, row])
+
     def _decide(self, boxes: Boxes, dtype: torch.dtype, offset: float):
         tau = _tau(dtype, self.config)
         dec, lvl, dec_raw, lvl_raw = margins(boxes.lb, boxes.scale, offset, self.tol, tau)
@@ -904,6 +977,9 @@ class BranchAndBound:
                 self._combine(sub, r2.lb, sub_ub, r2.magnitude)
                 sub.inter = r2.intermediate if cfg.parent_bounds else None
                 p2, n2, _ = self._decide(sub, dtype, offset)
+                if self.quad is not None and bool((~p2).any()):
+                    self._quadratic_pass(state, sub, (~p2).nonzero().reshape(-1), dtype)
+                    p2, n2, _ = self._decide(sub, dtype, offset)
                 done = batch.select(proven.nonzero().reshape(-1))
                 if len(done) > 0:
                     out.leaves[dtype].append(done)

@@ -172,3 +172,24 @@ def failure_reason(
         f"x_{{k+{step + 1}}} leaves the domain: {names[dim]} is {which} bound by "
         f"{-float(y[k]):.6g}{at}"
     )
+
+
+class UnrolledStates(nn.Module):
+    """``x: [B, n] -> [x_{k+1}, ..., x_{k+M}]: [B, M n]`` (step-major), the closed loop alone.
+
+    The graph :class:`lyapverify.bounds.quadratic.QuadraticDecrease` relaxes when V is
+    quadratic (V itself is then kept exact).
+    """
+
+    def __init__(self, system: nn.Module, controller: nn.Module, M: int):
+        super().__init__()
+        if int(M) < 1:
+            raise ValueError(f"M must be at least 1, got {M}")
+        self.system, self.controller, self.M = system, controller, int(M)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out, xi = [], x
+        for _ in range(self.M):
+            xi = self.system(xi, self.controller(xi))
+            out.append(xi)
+        return torch.cat(out, dim=1)

@@ -418,7 +418,15 @@ def _verify_problem(
         "batch_size": cfg.batch_size,
         "reason": bres.reason if bres is not None else ("PGD counterexample" if cex else ""),
     }
-    for k in ("crown_domains", "fp64_domains", "max_frontier", "attacks", "bound_s", "attack_s"):
+    for k in (
+        "crown_domains",
+        "quadratic_domains",
+        "fp64_domains",
+        "max_frontier",
+        "attacks",
+        "bound_s",
+        "attack_s",
+    ):
         if k in src:
             bab_report[k] = src[k]
     if state is not None:
@@ -546,7 +554,10 @@ def _search_rho(
             desc=f"rho={rho:.6g}",
         )
         tt["bab_s"] += time.perf_counter() - t0
-        search["probes"].append({"rho": rho, "status": bres.status})
+        probe = {"rho": rho, "status": bres.status}
+        if bres.reason and bres.status == "unknown":
+            probe["reason"] = bres.reason
+        search["probes"].append(probe)
         if bres.status == "verified":
             if rho >= search["lo"]:
                 search["lo"], best = rho, bres
@@ -557,8 +568,13 @@ def _search_rho(
                 cex_best = bres.counterexample
                 search["witness"] = cex_best
         else:
-            search["hi_unknown"] = rho
-            break  # out of time (or frontier): keep the best proven level
+            prev = search["hi_unknown"]
+            search["hi_unknown"] = rho if prev is None else min(prev, rho)
+            if bres.reason == "timeout" or time.perf_counter() > deadline:
+                break  # out of time: keep the best proven level
+            # undecided with time left (the frontier cap): a lower level may be decided; its
+            # search starts afresh, since the capped frontier would stop it at once
+            state = BaBState.initial(graph, cfg)
         lo = search["lo"]
         uppers = [h for h in (search["hi_falsified"], search["hi_unknown"]) if h is not None]
         if not uppers:

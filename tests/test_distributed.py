@@ -236,7 +236,8 @@ def test_ray_subdomains_planted_violation(ray_cluster, tmp_path):
 def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
     """Ctrl-C mid-search checkpoints the open boxes; the rerun finishes the same proof."""
     monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool(1))
-    spec = verify_spec(tmp_path, "ok", 5.0)
+    # CROWN alone: with the exact-V bounds the proof fits in one slice (nothing to interrupt)
+    spec = verify_spec(tmp_path, "ok", 5.0, extra_verifier=", quadratic: off")
     out = tmp_path / "o"
     seen: list = []
 

@@ -191,7 +191,8 @@ def _ckpt(out: Path) -> Path:
     return found[0]
 
 
-RESUME_VERIFIER = "batch_size: 48, checkpoint_interval: 0, attack_interval: 0"
+# CROWN alone (quadratic: off): with the exact-V bounds the search ends before the interrupt
+RESUME_VERIFIER = "batch_size: 48, checkpoint_interval: 0, attack_interval: 0, quadratic: off"
 
 
 def test_resume_after_interrupt_loses_no_proven_box(tmp_path, monkeypatch):
@@ -378,3 +379,28 @@ def test_cuda_device_verifies(tmp_path):
     cpu = verify(spec)
     assert cpu.status == "verified"
     assert res.roa["fraction"] == pytest.approx(cpu.roa["fraction"], abs=0.02)
+
+
+def test_rho_search_goes_below_a_level_the_frontier_cap_leaves_undecided():
+    """rho: auto with a tiny max_frontier: the first probe (just under the PGD-falsified level)
+    is undecided by the cap, not by time; the search goes on below it and proves a level."""
+    from tests.test_bab import make_problem
+
+    p = make_problem(M=1)
+    kw = dict(
+        rho="auto",
+        timeout=120,
+        pgd_starts=512,
+        pgd_steps=20,
+        presplit=64,
+        min_frontier=256,
+        sample_check=2000,
+        roa_samples=10000,
+        roa_trials=1,
+    )
+    free = verify(p, max_frontier=100000, **kw)
+    capped = verify(p, max_frontier=200, **kw)
+    assert free.status == capped.status == "verified"
+    first = capped.rho_search["probes"][0]
+    assert first["status"] == "unknown" and "open boxes" in first["reason"]
+    assert capped.rho <= free.rho and capped.rho >= 0.97 * free.rho

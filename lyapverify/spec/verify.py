@@ -238,6 +238,7 @@ class VerifierSpec(StrictModel):
     rho_rtol: PositiveFloat = 0.01  # rho: auto stops when (hi - lo) <= rho_rtol * hi
     sample_check: int = 10_000  # float64 samples re-checked after a proof (0: off)
     threads: int = 1  # torch CPU threads of `lyapverify run` (OpenMP spinning hurts shared CPUs)
+    quadratic: Literal["auto", "off"] = "auto"  # exact-V bounds when V is quadratic
 
     @field_validator(
         "batch_size",
@@ -257,6 +258,16 @@ class VerifierSpec(StrictModel):
     def _positive(cls, v: int) -> int:
         if v < 1:
             raise ValueError(f"must be at least 1, got {v}")
+        return v
+
+    @field_validator("quadratic", mode="before")
+    @classmethod
+    def _yaml_off(cls, v: Any) -> Any:
+        """YAML reads a bare ``off`` as False (and ``on`` as True)."""
+        if v is False:
+            return "off"
+        if v is True:
+            return "auto"
         return v
 
     @field_validator("attack_interval", "sample_check")

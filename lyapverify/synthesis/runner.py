@@ -507,7 +507,11 @@ def verify_spec_text(spec: Any, out_dir: Path, verify_spec: Path, rho: float) ->
         )
     lines += [
         f"controller: {{onnx: {rel.as_posix()}/controller.onnx}}",
-        f"lyapunov: {{onnx: {rel.as_posix()}/lyapunov.onnx}}",
+        (  # a quadratic V from its state dict: the verifier then keeps V exact
+            f"lyapunov: {{type: quadratic, state_dict: {rel.as_posix()}/lyapunov.pt}}"
+            if spec.lyapunov_type == "quadratic"
+            else f"lyapunov: {{onnx: {rel.as_posix()}/lyapunov.onnx}}"
+        ),
         f"condition: {{M: {c.M}, sigma: {json.dumps(list(c.sigma))}, alpha: {c.alpha}, "
         f"origin_box: {c.origin_box}, tolerance: {c.tolerance}}}",
         f"rho: {_fmt(rho)}",

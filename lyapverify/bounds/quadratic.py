@@ -1,0 +1,184 @@
+"""Bounds on eq:verifier_condition's decrease and level rows for a quadratic certificate.
+
+For ``V(x) = d^T Q d`` with ``d = x - x*``, linear relaxation of V (CROWN on the unrolled
+graph) loses ``O(||Q|| w^2)`` on a box of width ``w``, while ``-F`` near the equilibrium is
+only ``O(mu |d|^2)`` (``mu`` the relative decrease per step): boxes must shrink with
+``|d|``, and in 6-D the shells around the origin box need millions of boxes. Here V's
+quadratic is kept exact and only the closed-loop states are relaxed:
+
+1. CROWN on the states graph ``x -> [x_{k+1}, ..., x_{k+M}]`` gives, per box and step,
+   ``lA_i x + lb_i <= x_{k+i} <= uA_i x + ub_i``. With the midpoint ``P_i, p_i`` and the
+   half-gap, ``x_{k+i} - x* = z_i(x) + e_i`` with ``z_i = P_i x + p_i - x*`` and
+   ``|e_i| <= Delta_i`` on the box (elementwise; the half-gap's maximum over the box).
+2. ``F = sum_i s_i V(x_{k+i}) - (1 - alpha) V(x)``, ``s_i = sigma_i / M``
+   (eq:generalized_loss), so
+   ``F = q(x) + sum_i s_i (2 (Q z_i)^T e_i + e_i^T Q e_i)`` with ``q`` the exact quadratic
+   ``sum_i s_i z_i^T Q z_i - (1 - alpha) d^T Q d``.
+3. ``max_box q``: ``q = [q - l |x - c|^2] + l |x - c|^2`` with ``l >= lambda_max(Hess q / 2)^+``;
+   the bracket is concave, so its tangent plane at any point ``x0`` bounds it from above and
+   the plane's maximum over the box is a sound bound (tight when ``x0`` is the maximiser,
+   found by projected accelerated gradient). The cross terms are bounded by interval
+   products, ``e^T Q e <= Delta^T |Q| Delta``.
+4. The level row: ``V`` is convex, so its tangent plane at the (approximate) minimiser bounds
+   ``min_box V`` from below.
+
+Near the equilibrium the states graph is almost affine, ``Delta`` is ``O(w^2 + w |d|)``, and
+the bound on ``-F`` keeps ``-F``'s own ``|d|^2`` scale: boxes of width comparable to ``|d|``
+are proven. Every quantity is computed in float64; :meth:`QuadraticDecrease.bound` returns a
+magnitude scale for the caller's float-margin rule.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+
+@dataclass
+class QuadraticBounds:
+    """Per box (``[B]`` float64): ``neg_F_lb <= -F(x)``, ``V_lb <= V(x)`` on the box, and the
+    magnitude ``scale`` of the computation (rounding error is about ``eps * scale``)."""
+
+    neg_F_lb: torch.Tensor
+    V_lb: torch.Tensor
+    scale: torch.Tensor
+
+
+def concave_box_max(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    c: torch.Tensor,
+    lo: torch.Tensor,
+    up: torch.Tensor,
+    iters: int,
+) -> torch.Tensor:
+    """Upper bound on ``max_{lo <= x <= up} x^T H x + g^T x + c`` for ``H: [B, n, n]``
+    negative semidefinite, ``g, lo, up: [B, n]``, ``c: [B]`` -> ``[B]``.
+
+    Sound for any number of iterations (the tangent plane of a concave function lies above
+    it); ``iters`` steps of projected FISTA only make it tight.
+    """
+    H2 = 2.0 * H
+    x = 0.5 * (lo + up)
+    if int(iters) > 0:
+        # step 1/L, L = 2 lambda_max(-H) <= 2 max row sum (Gershgorin; no eigensolve)
+        step = 1.0 / H2.abs().sum(dim=2).amax(dim=1).clamp(min=1e-30)[:, None]  # [B, 1]
+        y, t = x, 1.0
+        for _ in range(int(iters)):
+            grad = torch.bmm(H2, y.unsqueeze(2)).squeeze(2) + g
+            x_new = torch.minimum(torch.maximum(y + step * grad, lo), up)
+            t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+            y = x_new + ((t - 1.0) / t_new) * (x_new - x)
+            x, t = x_new, t_new
+    Hx = torch.bmm(H, x.unsqueeze(2)).squeeze(2)
+    grad = 2.0 * Hx + g
+    val = (x * Hx).sum(dim=1) + (g * x).sum(dim=1) + c
+    return val + torch.maximum(grad * (lo - x), grad * (up - x)).sum(dim=1)
+
+
+def quadratic_box_max(
+    H: torch.Tensor,
+    g: torch.Tensor,
+    c: torch.Tensor,
+    lo: torch.Tensor,
+    up: torch.Tensor,
+    iters: int,
+) -> torch.Tensor:
+    """Upper bound on ``max_box x^T H x + g^T x + c`` for any symmetric ``H: [B, n, n]``.
+
+    Splits off ``l |x - m|^2`` (``m`` the box centre, ``l`` above ``lambda_max(H)^+`` with a
+    float margin) so that the rest is concave (:func:`concave_box_max`), and bounds the split
+    part by ``l |up - lo|^2 / 4``.
+    """
+    n = H.shape[-1]
+    lam = torch.linalg.eigvalsh(H).amax(dim=1)  # [B]
+    norm = H.abs().sum(dim=(1, 2))
+    lp = lam.clamp(min=0.0) + 1e-12 * (1.0 + norm)  # eigvalsh errors are ~eps * ||H||
+    m, r = 0.5 * (lo + up), 0.5 * (up - lo)
+    eye = torch.eye(n, dtype=H.dtype, device=H.device)
+    Hc = H - lp[:, None, None] * eye
+    gc = g + 2.0 * lp[:, None] * m
+    cc = c - lp * (m * m).sum(dim=1)
+    return concave_box_max(Hc, gc, cc, lo, up, iters) + lp * (r * r).sum(dim=1)
+
+
+class QuadraticDecrease:
+    """Bounds on ``-F`` and ``V`` over boxes for ``V(x) = (x - x*)^T Q (x - x*)``.
+
+    ``states``: a :class:`~lyapverify.bounds.BoundedGraph` (float64) of
+    ``x: [B, n] -> [x_{k+1}, ..., x_{k+M}]: [B, M n]`` (step-major); ``Q: [n, n]``
+    symmetric positive definite; ``x_eq: [n]``; ``sigma`` (M weights) and ``alpha`` as in
+    eq:generalized_loss. ``iters``: FISTA steps of the box maximisations.
+    """
+
+    def __init__(
+        self,
+        states: Any,
+        Q: torch.Tensor,
+        x_eq: torch.Tensor,
+        sigma: Sequence[float],
+        alpha: float,
+        *,
+        method: str = "crown",
+        iters: int = 50,
+    ):
+        self.states = states
+        self.M = len(sigma)
+        dev = states.device
+        f64 = torch.float64
+        Q = torch.as_tensor(Q, dtype=f64, device=dev)
+        self.Q = 0.5 * (Q + Q.T)
+        self.Qabs = self.Q.abs()
+        self.n = int(self.Q.shape[0])
+        self.x_eq = torch.as_tensor(x_eq, dtype=f64, device=dev).reshape(-1)
+        self.s = torch.tensor([float(v) / self.M for v in sigma], dtype=f64, device=dev)
+        self.alpha = float(alpha)
+        self.method = method
+        self.iters = int(iters)
+
+    def bound(self, lo: torch.Tensor, up: torch.Tensor) -> QuadraticBounds:
+        """``lo, up: [B, n]`` (any float dtype; bounded in float64) -> :class:`QuadraticBounds`."""
+        f64 = torch.float64
+        lo, up = lo.to(f64), up.to(f64)
+        B, n, M = lo.shape[0], self.n, self.M
+        res = self.states.bound(lo, up, method=self.method, return_A=True, return_magnitude=True)
+        lA, uA = res.lA.reshape(B, M, n, n), res.uA.reshape(B, M, n, n)
+        lb, ub = res.lbias.reshape(B, M, n), res.ubias.reshape(B, M, n)
+        m, r = 0.5 * (lo + up), 0.5 * (up - lo)  # [B, n]
+        P, p = 0.5 * (lA + uA), 0.5 * (lb + ub) - self.x_eq  # z_i = P_i x + p_i
+        dA, db = 0.5 * (uA - lA), 0.5 * (ub - lb)
+        delta = (  # max over the box of the half-gap  dA_i x + db_i  (>= |e_i|)
+            torch.einsum("bmij,bj->bmi", dA, m) + torch.einsum("bmij,bj->bmi", dA.abs(), r) + db
+        ).clamp(min=0.0)
+        Q, s, a = self.Q, self.s, self.alpha
+        # q(x) = sum_i s_i z_i^T Q z_i - (1 - a) (x - x*)^T Q (x - x*) = x^T H x + g^T x + c
+        H = torch.einsum("m,bmki,kl,bmlj->bij", s, P, Q, P) - (1.0 - a) * Q
+        H = 0.5 * (H + H.transpose(1, 2))
+        Qx = Q @ self.x_eq
+        g = 2.0 * torch.einsum("m,bmki,kl,bml->bi", s, P, Q, p) + 2.0 * (1.0 - a) * Qx
+        c = torch.einsum("m,bmk,kl,bml->b", s, p, Q, p) - (1.0 - a) * float(self.x_eq @ Qx)
+        q_max = quadratic_box_max(H, g, c, lo, up, self.iters)
+        # cross terms: 2 (Q z_i)^T e_i + e_i^T Q e_i, by interval products
+        zc = torch.einsum("bmij,bj->bmi", P, m) + p
+        zr = torch.einsum("bmij,bj->bmi", P.abs(), r)
+        Qz = (zc @ Q).abs() + zr @ self.Qabs  # max |(Q z_i)_j| on the box
+        cross = (2.0 * Qz * delta + (delta @ self.Qabs) * delta).sum(dim=2)  # [B, M]
+        F_ub = q_max + (cross * s).sum(dim=1)
+        # V >= tangent plane at the minimiser (V convex): -max(-V)
+        d_lo, d_hi = lo - self.x_eq, up - self.x_eq
+        negQ = (-Q).expand(B, n, n)
+        zero = torch.zeros(B, n, dtype=f64, device=lo.device)
+        V_lb = -concave_box_max(negQ, zero, zero[:, 0], d_lo, d_hi, self.iters)
+        # magnitude: |z|_Q^2-sized terms, |V| on the box and the engine's intermediates
+        zmax = zc.abs() + zr + delta
+        dmax = torch.maximum(d_lo.abs(), d_hi.abs())
+        vz = ((zmax @ self.Qabs) * zmax).sum(dim=2)  # [B, M]
+        v0 = ((dmax @ self.Qabs) * dmax).sum(dim=1)
+        scale = 1.0 + (vz * s).sum(dim=1) + v0 + (cross * s).sum(dim=1)
+        if res.magnitude is not None:
+            scale = torch.maximum(scale, res.magnitude.to(f64).reshape(-1))
+        return QuadraticBounds(neg_F_lb=-F_ub, V_lb=V_lb.clamp(min=0.0), scale=scale)

@@ -1,0 +1,148 @@
+"""Exact-V bounds for a quadratic certificate (lyapverify/bounds/quadratic.py).
+
+Containment against sampling on boxes near, around and away from the equilibrium; the box
+maximisation against brute force; and, in the branch-and-bound, the same verdicts with and
+without it, a planted violation found with it on, and fewer domains near the origin.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lyapverify import nets
+from lyapverify.bab import BaBConfig, BranchAndBound, ConditionGraph
+from lyapverify.bounds.quadratic import concave_box_max, quadratic_box_max
+from lyapverify.problem import VerificationProblem
+from lyapverify.systems import get_system
+from tests.test_bab import WeakenedController, lqr_pendulum, make_problem, simulate_violation
+
+
+def _random_boxes(center_scale, width_scale, B, n, g, dtype=torch.float64):
+    c = (torch.rand(B, n, generator=g, dtype=dtype) * 2 - 1) * center_scale
+    w = torch.rand(B, n, generator=g, dtype=dtype) * width_scale
+    return c - w / 2, c + w / 2
+
+
+def _sampled_min(fn, lo, up, k, g):
+    """min over k uniform points and the centre of each box: ``[B]``."""
+    B, n = lo.shape
+    x = lo[:, None] + (up - lo)[:, None] * torch.rand(B, k, n, generator=g, dtype=lo.dtype)
+    x = torch.cat([x, 0.5 * (lo + up)[:, None]], dim=1).reshape(-1, n)
+    with torch.no_grad():
+        return fn(x).reshape(B, k + 1).amin(dim=1)
+
+
+@pytest.mark.parametrize("definite", [True, False])
+def test_box_max_is_sound_and_tight_in_2d(definite):
+    g = torch.Generator().manual_seed(0)
+    B = 64
+    A = torch.randn(B, 2, 2, generator=g, dtype=torch.float64)
+    H = -(A @ A.transpose(1, 2)) if definite else 0.5 * (A + A.transpose(1, 2))
+    gv = torch.randn(B, 2, generator=g, dtype=torch.float64)
+    c = torch.randn(B, generator=g, dtype=torch.float64)
+    lo, up = _random_boxes(1.0, 2.0, B, 2, g)
+    t = torch.linspace(0, 1, 201, dtype=torch.float64)
+    gx, gy = torch.meshgrid(t, t, indexing="ij")
+    pts = torch.stack([gx.reshape(-1), gy.reshape(-1)], 1)  # [P, 2]
+    x = lo[:, None] + (up - lo)[:, None] * pts[None]  # [B, P, 2]
+    val = torch.einsum("bpi,bij,bpj->bp", x, H, x) + (x * gv[:, None]).sum(-1) + c[:, None]
+    brute = val.amax(dim=1)
+    fn = concave_box_max if definite else quadratic_box_max
+    ub = fn(H, gv, c, lo, up, 300)
+    assert bool((ub >= brute - 1e-9).all())
+    if definite:  # the tangent plane at the maximiser: tight
+        assert float((ub - brute).max()) < 1e-3 * (1 + float(brute.abs().max()))
+    ub0 = fn(H, gv, c, lo, up, 0)  # no iterations: still sound
+    assert bool((ub0 >= brute - 1e-9).all())
+
+
+def _quadrotor_problem(seed=0, M=2):
+    s = get_system("quadrotor2d")
+    torch.manual_seed(seed)
+    ctrl = nets.make_controller(s, (8,), "leaky_relu")
+    R = torch.eye(6) + 0.3 * torch.randn(6, 6)
+    V = nets.QuadraticLyapunov(R, s.x_eq, eps=0.01)
+    sigma = {1: (1.0,), 2: (0.4, 1.6)}[M]
+    return VerificationProblem(
+        s, ctrl, V, M, sigma, 0.001, s.domain_lower.clone(), s.domain_upper.clone()
+    )
+
+
+@pytest.mark.parametrize(
+    "which,center,width",
+    [
+        ("pendulum", 0.02, 0.02),  # around the origin (boxes contain it)
+        ("pendulum", 0.5, 0.2),
+        ("quadrotor", 0.01, 0.01),
+        ("quadrotor", 0.3, 0.2),
+    ],
+)
+def test_quadratic_bounds_contain_sampled_values(which, center, width):
+    p = make_problem(M=3) if which == "pendulum" else _quadrotor_problem()
+    q = ConditionGraph(p, rho_graph=0.0).quadratic()
+    assert q is not None
+    g = torch.Generator().manual_seed(3)
+    scale = (p.upper - p.lower).double() / 2
+    lo, up = _random_boxes(center, width, 96, p.n, g)
+    lo, up = lo * scale, up * scale
+    b = q.bound(lo, up)
+    p64 = p.to(dtype=torch.float64)
+    cond = p64.condition_module(0.0)
+    negF = _sampled_min(lambda x: cond(x)[:, 0], lo, up, 300, g)
+    V = _sampled_min(lambda x: p64.lyapunov(x)[:, 0], lo, up, 300, g)
+    slack = 1e-10 * b.scale
+    assert bool((negF >= b.neg_F_lb - slack).all()), float((b.neg_F_lb - negF).max())
+    assert bool((V >= b.V_lb - slack).all())
+
+
+def test_quadratic_bound_proves_near_origin_boxes_crown_does_not():
+    """The point of the module: boxes as wide as their distance to x* (LQR pendulum, M = 1)."""
+    p = make_problem(M=1)
+    graph = ConditionGraph(p, rho_graph=0.0)
+    q = graph.quadratic()
+    g = torch.Generator().manual_seed(5)
+    r = 0.05
+    c = torch.rand(512, 2, generator=g, dtype=torch.float64) * 2 - 1
+    c = c / c.abs().amax(1, keepdim=True) * 1.5 * r
+    lo, up = c - r / 2, c + r / 2
+    crown = graph.graph(torch.float64).bound(lo, up, method="crown", need_upper=False).lb[:, 0]
+    quad = q.bound(lo, up).neg_F_lb
+    assert float((quad > 0).double().mean()) > 0.9
+    assert float((crown > 0).double().mean()) < 0.5
+
+
+def test_bab_with_and_without_quadratic_bounds_agree_and_it_saves_domains():
+    p = make_problem(M=2, origin_box=0.002)
+    graph = ConditionGraph(p, rho_graph=0.0)
+    base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
+    on, _ = BranchAndBound(graph, BaBConfig(**base)).run(10.0, progress=False)
+    off, _ = BranchAndBound(graph, BaBConfig(quadratic="off", **base)).run(10.0, progress=False)
+    assert on.status == off.status == "verified"
+    assert on.stats["quadratic_domains"] > 0 and "quadratic_domains" not in off.stats
+    assert on.stats["domains"] < off.stats["domains"]
+    assert math.isclose(on.proven_volume, on.region_volume, rel_tol=1e-9)
+
+
+def test_planted_violation_is_found_with_quadratic_bounds():
+    s, K, P = lqr_pendulum()
+    p = make_problem(M=2, controller=WeakenedController(K))
+    graph = ConditionGraph(p, rho_graph=12.0)
+    assert graph.quadratic() is not None
+    base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
+    res, _ = BranchAndBound(graph, BaBConfig(**base)).run(12.0, progress=False)
+    assert res.status == "falsified"
+    assert res.stats.get("quadratic_domains", 0) > 0
+    assert simulate_violation(p, res.counterexample["x"], 12.0) > 0
+
+
+def test_neural_certificate_has_no_quadratic_bound():
+    s = get_system("pendulum")
+    V = nets.appendix_f_lyapunov(s)
+    ctrl = nets.appendix_f_controller(s)
+    p = VerificationProblem(
+        s, ctrl, V, 1, (1.0,), 0.001, s.domain_lower.clone(), s.domain_upper.clone()
+    )
+    assert ConditionGraph(p, rho_graph=0.0).quadratic() is None

@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""Exact-V bounds (``verifier.quadratic: auto``) against CROWN alone (``off``), same run.
+
+    python tools/bench_quadratic.py [--repeat 1] [--json OUT]
+
+Runs the shipped verify specs whose certificate is quadratic (path tracking M = 1, 2, 3, the
+LQR pendulum M = 3, and the 6-D quadrotor LQR pair M = 1), once with ``quadratic: auto`` and
+once with ``off``, in-process (ROA Monte Carlo cut to 10^5 samples; ``--timeout`` caps each
+run). A certificate given as ONNX is read as ``type: quadratic`` from its state dict so that
+the verifier knows V is quadratic. Prints, per spec, status, BaB domains and verify time of
+both, and the ratios off / auto (a lower bound when ``off`` ends ``unknown``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SPECS = [
+    "path_tracking_M1",
+    "path_tracking_M2",
+    "path_tracking_M3",
+    "pendulum_lqr_M3",
+    "quadrotor2d_lqr_M1",
+]
+
+
+def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
+    """``specs/<name>.yaml`` with V from ``lyapunov.pt`` as ``type: quadratic`` and
+    ``verifier.quadratic: <mode>``, written to ``out_dir`` (absolute model paths)."""
+    src = (REPO / "specs" / f"{name}.yaml").read_text()
+    model = (REPO / "models" / name).resolve()
+    text = re.sub(
+        r"(?m)^lyapunov: \{onnx:.*$",
+        f"lyapunov: {{type: quadratic, state_dict: {model}/lyapunov.pt}}",
+        src,
+    )
+    text = text.replace("../models/", f"{(REPO / 'models').resolve()}/")
+    text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
+    m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
+    inner = m.group(1) if m else ""
+    inner = re.sub(r'"?quadratic"?:\s*"?\w+"?,?\s*', "", inner).strip().rstrip(",")
+    inner = (inner + ", " if inner else "") + f"quadratic: {mode}"
+    if m:
+        text = text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
+    else:
+        text += f"\nverifier: {{{inner}}}\n"
+    path = out_dir / f"{name}_{mode}.yaml"
+    path.write_text(text)
+    return path
+
+
+def run_one(path: Path, timeout: float | None) -> dict:
+    from lyapverify import verify
+
+    r = verify(path, **({"timeout": timeout} if timeout else {}))
+    return {
+        "status": r.status,
+        "domains": int(r.bab.get("domains", 0)),
+        "quadratic_domains": int(r.bab.get("quadratic_domains", 0)),
+        "verify_s": float(r.timing.get("verify_s", float("nan"))),
+        "roa": None if r.roa is None else float(r.roa["volume"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--specs", default=",".join(SPECS))
+    ap.add_argument("--timeout", type=float, default=None, help="seconds per run")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.specs.split(","):
+            res = {}
+            for mode in ("auto", "off"):
+                spec = quadratic_spec(name, mode, Path(tmp))
+                runs = [run_one(spec, args.timeout) for _ in range(args.repeat)]
+                best = dict(runs[0])
+                best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
+                res[mode] = best
+            a, o = res["auto"], res["off"]
+            row = {
+                "spec": name,
+                "auto": a,
+                "off": o,
+                "domain_ratio": o["domains"] / max(a["domains"], 1),
+                "time_ratio": o["verify_s"] / max(a["verify_s"], 1e-9),
+            }
+            rows.append(row)
+            print(
+                f"{name:18s} auto: {a['status']:8s} {a['domains']:>9d} domains {a['verify_s']:7.2f} s"
+                f" | off: {o['status']:8s} {o['domains']:>9d} domains {o['verify_s']:7.2f} s"
+                f" | off/auto domains {row['domain_ratio']:.2f}x time {row['time_ratio']:.2f}x",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

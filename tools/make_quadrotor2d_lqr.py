@@ -1,0 +1,112 @@
+#!/usr/bin/env python3
+"""Write and prove the 2D quadrotor's LQR reference specs ``specs/quadrotor2d_lqr_M{1,2,3}.yaml``.
+
+The 6-D baseline the exact-V bounds (``lyapverify/bounds/quadratic.py``) make provable on
+this CPU: the saturated linear feedback ``u = clamp(u* - K x, 0, 2.5 u*)`` and the quadratic
+certificate ``V = x^T P x`` of the LQR initialisation of ``specs/synthesize_quadrotor2d_M1.yaml``
+(seed 0: discrete LQR on the linearisation and its gain search, deterministic), with
+``sigma`` = (1), (0.4, 1.6), (0.3, 1.5, 1.2), ``alpha`` 0.001 and origin box 0.01.
+
+For each M: a spec with ``rho: auto`` is run (PGD bisection, then branch-and-bound probes);
+the proven level, rounded down to 4 significant digits, is written into the spec, which is
+then run once more at that fixed level. Both runs' status, rho, BaB domains, times and ROA
+volume are printed.
+
+usage: python tools/make_quadrotor2d_lqr.py [--M 1,2,3] [--timeout 900] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}
+
+
+def _matrix(a) -> str:
+    return "[" + ", ".join("[" + ", ".join(f"{v:.17g}" for v in row) + "]" for row in a) + "]"
+
+
+def spec_text(K, P, M: int, rho: str, timeout: float) -> str:
+    return (
+        f"# 2D quadrotor, LQR reference pair (M = {M}): saturated linear feedback and V = x^T P x\n"
+        "# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).\n"
+        "# Written by `python tools/make_quadrotor2d_lqr.py`; proven with the exact-V bounds\n"
+        "# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).\n"
+        "task: verify\n"
+        "system: {name: quadrotor2d}\n"
+        f"controller: {{type: linear, K: {_matrix(K)}}}\n"
+        f"lyapunov: {{type: quadratic, P: {_matrix(P)}}}\n"
+        f"condition: {{M: {M}, sigma: {json.dumps(SIGMA[M])}, alpha: 0.001, origin_box: 0.01, "
+        "tolerance: 0.0}\n"
+        f"rho: {rho}\n"
+        f"verifier: {{method: crown, timeout: {timeout:g}}}\n"
+        "roa: {samples: 1000000, trials: 10}\n"
+        "seed: 0\n"
+    )
+
+
+def _floor4(x: float) -> float:
+    e = math.floor(math.log10(abs(x))) - 3
+    return math.floor(x / 10**e) * 10**e
+
+
+def _summary(r) -> dict:
+    return {
+        "status": r.status,
+        "rho": r.rho,
+        "domains": int(r.bab.get("domains", 0)),
+        "quadratic_domains": int(r.bab.get("quadratic_domains", 0)),
+        "verify_s": float(r.timing.get("verify_s", float("nan"))),
+        "roa": None if r.roa is None else {k: r.roa[k] for k in ("volume", "std", "fraction")},
+        "bracket": (r.rho_search or {}).get("bracket"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--M", default="1,2,3")
+    ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    import torch
+
+    from lyapverify import verify
+    from lyapverify.spec import load_spec
+    from lyapverify.synthesis.runner import build
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    syn = build(load_spec(REPO / "specs" / "synthesize_quadrotor2d_M1.yaml").model, 0)
+    K, P = syn.init_info["K"], syn.init_info["P"]
+    print(f"LQR initialisation (gain search) in {time.perf_counter() - t0:.1f} s", flush=True)
+    out = {}
+    for M in (int(m) for m in args.M.split(",")):
+        path = REPO / "specs" / f"quadrotor2d_lqr_M{M}.yaml"
+        path.write_text(spec_text(K, P, M, "auto", args.timeout))
+        found = verify(path, progress=True)
+        row = {"auto": _summary(found)}
+        print(f"M={M} rho auto: {row['auto']}", flush=True)
+        if found.status != "verified":
+            out[M] = row
+            continue
+        rho = _floor4(float(found.rho))
+        path.write_text(spec_text(K, P, M, f"{rho:g}", args.timeout))
+        fixed = verify(path, progress=True)
+        row["fixed"] = _summary(fixed)
+        print(f"M={M} rho {rho:g}: {row['fixed']}", flush=True)
+        out[M] = row
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
