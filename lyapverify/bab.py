@@ -928,7 +928,7 @@ class BranchAndBound:
         ratio = float(self.config.fp64_margin) / max(_tau(dtype, self.config), 1e-300)
         k = self.graph.level_index
         for row, new in ((0, q.neg_F_lb), (k, q.V_lb - self.graph.rho_graph)):
-            new = new.to(boxes.lb.dtype)
+            new, _ = _outward(new, new, boxes.lb.dtype)  # a float32 lb rounds down
             old = boxes.lb[idx, row]
             take = new > old
             boxes.lb[idx, row] = torch.where(take, new, old)

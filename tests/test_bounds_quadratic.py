@@ -146,3 +146,16 @@ def test_neural_certificate_has_no_quadratic_bound():
         s, ctrl, V, 1, (1.0,), 0.001, s.domain_lower.clone(), s.domain_upper.clone()
     )
     assert ConditionGraph(p, rho_graph=0.0).quadratic() is None
+
+
+def test_bad_quadratic_setting_is_one_line_exit_2(tmp_path, capsys):
+    from batch_specs import verify_spec
+
+    from lyapverify.cli import main
+
+    spec = verify_spec(tmp_path, "bad", 5.0, extra_verifier=", quadratic: maybe")
+    assert main(["run", str(spec), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "verifier.quadratic" in err[0] and "bad.yaml" in err[0]
+    off = verify_spec(tmp_path, "off", 5.0, extra_verifier=", quadratic: off")  # YAML's False
+    assert main(["run", str(off), "--no-progress"]) == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -271,3 +272,45 @@ def test_shipped_M3_has_no_sampled_counterexample_1e6(spec_file):
         pytest.skip("spec not shipped")
     _, rc = _sample_check(spec_file, 1_000_000)
     assert not bool(rc.confirmed.any())
+
+
+QUADROTOR_LQR = [REPO / "specs" / f"quadrotor2d_lqr_M{M}.yaml" for M in (1, 2, 3)]
+
+
+def _sublevel_points(p, n, seed):
+    """``[k, 6]`` float64 points of {V <= rho} inside X (uniform in the ellipsoid, clipped)."""
+    g = torch.Generator().manual_seed(seed)
+    Q = p.lyapunov.Q().detach().double()
+    L = torch.linalg.cholesky(Q)  # V = |L^T d|^2
+    u = torch.randn(n, 6, generator=g, dtype=torch.float64)
+    u = (
+        u
+        / u.norm(dim=1, keepdim=True)
+        * torch.rand(n, 1, generator=g, dtype=torch.float64) ** (1 / 6)
+    )
+    d = torch.linalg.solve_triangular(L.T, (u * math.sqrt(p.rho)).T, upper=True).T
+    x = d + p.x_eq.double()
+    inside = ((x >= p.lower.double()) & (x <= p.upper.double())).all(dim=1)
+    return x[inside & (d.abs().amax(dim=1) >= p.origin_box)]
+
+
+@pytest.mark.parametrize("spec_file", QUADROTOR_LQR, ids=lambda f: f.stem)
+def test_quadrotor_lqr_spec_has_no_counterexample_in_its_sublevel_set(spec_file):
+    from lyapverify.attack import find_counterexamples, recheck_by_simulation
+
+    spec = load_spec(spec_file).model
+    assert spec.lyapunov.type == "quadratic" and spec.controller.K is not None
+    p = problem_from_spec(spec)
+    x = _sublevel_points(p, 50_000, seed=7)
+    assert len(x) > 10_000
+    assert not bool(recheck_by_simulation(p, x).confirmed.any())
+    # a level 10% higher is falsified by PGD (the check can fail)
+    assert len(find_counterexamples(p.with_rho(p.rho * 1.1), seed=0)) > 0
+
+
+@pytest.mark.slow
+def test_quadrotor_lqr_M3_spec_verifies():
+    from lyapverify import verify
+
+    r = verify(REPO / "specs" / "quadrotor2d_lqr_M3.yaml", roa_samples=100_000, roa_trials=1)
+    assert r.status == "verified" and r.bab["quadratic_domains"] > 0
