@@ -233,13 +233,12 @@ class ConditionGraph:
         Its states graph ``x -> x_{k+1..k+M}`` is exported and checked against onnxruntime
         like the condition graph; ``Q = eps I + R^T R`` is formed in float64 from V's weights.
         """
-        if getattr(self, "_quadratic", False) is not False:
+        if hasattr(self, "_quadratic"):
             return self._quadratic
         from lyapverify.nets import QuadraticLyapunov
-
-        self._quadratic = None
         from lyapverify.problem import VerificationProblem
 
+        self._quadratic = None
         # only eq:verifier_condition itself (not e.g. the RL condition with sigma(x))
         standard = isinstance(self.problem, VerificationProblem)
         V = self.problem.lyapunov if standard else None
