@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from lyapverify.bounds import BoundedGraph
 from lyapverify.bounds.testing import check_sound
+from lyapverify.rl.formal import scaled_softmax
 
 ATOMS = ["relu", "leaky", "abs", "clamp", "sin", "cos", "tanh", "square", "product", "softmax"]
 
@@ -193,15 +194,7 @@ class SaturatedSoftmaxWeights(torch.nn.Module):
         self.M = M
 
     def forward(self, x):
-        z = self.net(x)
-        cols = [z[:, i : i + 1] for i in range(z.shape[1])]
-        while len(cols) > 1:
-            nxt = [b + torch.relu(a - b) for a, b in zip(cols[0::2], cols[1::2], strict=False)]
-            if len(cols) % 2:
-                nxt.append(cols[-1])
-            cols = nxt
-        e = torch.exp(z - cols[0])
-        s = self.M * e / e.sum(dim=1, keepdim=True)
+        s = scaled_softmax(self.net(x), self.M)
         V = (x * x).sum(dim=1, keepdim=True) + torch.abs(x[:, :1])
         return torch.cat([s, (s * V).sum(dim=1, keepdim=True) / self.M - 0.98 * V], dim=1)
 

@@ -40,6 +40,20 @@ from lyapverify.rl.train import rollout_states
 from lyapverify.systems.base import System
 
 
+def scaled_softmax(z: torch.Tensor, M: float) -> torch.Tensor:
+    """``M * softmax(z)`` for ``z: [B, k]``, as ``M exp(z - m) / sum_j exp(z_j - m)`` with
+    ``m = max_j z_j`` built from ``max(a, b) = b + relu(a - b)`` (bound-friendly: every
+    intermediate stays in [0, M])."""
+    cols = [z[:, i : i + 1] for i in range(z.shape[1])]
+    while len(cols) > 1:
+        nxt = [b + torch.relu(a - b) for a, b in zip(cols[0::2], cols[1::2], strict=False)]
+        if len(cols) % 2:
+            nxt.append(cols[-1])
+        cols = nxt
+    e = torch.exp(z - cols[0])
+    return M * e / e.sum(dim=1, keepdim=True)
+
+
 class FormalCondition(nn.Module):
     """``x: [B, n] -> y: [B, 2] = [−F(x), V(x) − ρ]`` with σ(x) inside (module docstring).
 
@@ -92,15 +106,7 @@ class FormalCondition(nn.Module):
         intermediate stays in [0, M]. The bound engine's Softmax rule forms exp(z_j − z_i),
         which overflows for trained σ networks (logit spreads of several hundred).
         """
-        z = self.sigma.net(obs)
-        cols = [z[:, i : i + 1] for i in range(z.shape[1])]
-        while len(cols) > 1:
-            nxt = [b + torch.relu(a - b) for a, b in zip(cols[0::2], cols[1::2], strict=False)]
-            if len(cols) % 2:
-                nxt.append(cols[-1])
-            cols = nxt
-        e = torch.exp(z - cols[0])
-        return self.M * e / e.sum(dim=1, keepdim=True)
+        return scaled_softmax(self.sigma.net(obs), self.M)
 
     def V_obs(self, obs: torch.Tensor) -> torch.Tensor:
         """eq:practical_V at observations ``obs: [B, d]`` -> ``[B, 1]``.

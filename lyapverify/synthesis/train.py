@@ -176,9 +176,9 @@ class Synthesizer:
         return float(self.spec.rho.boundary_multiplier) * V.min()
 
     # -- losses -------------------------------------------------------------------------
-    def point_loss(self, x: torch.Tensor, rho: Any) -> torch.Tensor:
-        """Mean eq:stability_loss over ``x: [B, n]`` (training alpha)."""
-        F, H, V = losses.condition_terms(
+    def _terms(self, x: torch.Tensor):
+        """``(F, H, V)`` of :func:`losses.condition_terms` at ``x: [B, n]`` (training alpha)."""
+        return losses.condition_terms(
             self.system,
             self.controller,
             self.lyapunov,
@@ -189,6 +189,10 @@ class Synthesizer:
             self.lower,
             self.upper,
         )
+
+    def point_loss(self, x: torch.Tensor, rho: Any) -> torch.Tensor:
+        """Mean eq:stability_loss over ``x: [B, n]`` (training alpha)."""
+        F, H, V = self._terms(x)
         return losses.stability_loss(F, H, V, rho, self.spec.train.c0).mean()
 
     def local_loss(self) -> torch.Tensor:
@@ -200,17 +204,7 @@ class Synthesizer:
                 raise ValueError("train.local.mode linear needs a quadratic lyapunov")
             return self._local_linear()
         x = self._local_points(int(lc.samples))
-        F, _, V = losses.condition_terms(
-            self.system,
-            self.controller,
-            self.lyapunov,
-            x,
-            self.M,
-            self.sigma,
-            self.alpha_train,
-            self.lower,
-            self.upper,
-        )
+        F, _, V = self._terms(x)
         return torch.relu(F / V.clamp_min(1e-30)).mean()
 
     def _local_points(self, k: int) -> torch.Tensor:
