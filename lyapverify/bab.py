@@ -122,7 +122,9 @@ class BaBConfig:
     on_counterexample: str = "stop"  # stop | continue (map proven / falsified / undecided)
     min_width: float = 0.0  # set aside open boxes no wider than this fraction of X (0: never)
     max_counterexamples: int = 100  # continue mode: confirmed counterexamples kept
-    quadratic: str = "auto"  # auto: exact-V bounds when V is quadratic (bounds/quadratic.py) | off
+    # exact-V bounds when V is quadratic (bounds/quadratic.py): auto (with the conditional
+    # rows over box ∩ {V <= rho}) | bounds (without them) | off
+    quadratic: str = "auto"
 
     @classmethod
     def from_spec(cls, v: Any, seed: int = 0) -> BaBConfig:
@@ -264,6 +266,8 @@ class ConditionGraph:
                 self.problem.sigma,
                 self.problem.alpha,
                 method="crown" if method == "ibp" else method,
+                lower=lo.double().to(self.device),  # the condition graph's float32 X
+                upper=up.double().to(self.device),
             )
         return self._quadratic
 
@@ -659,6 +663,18 @@ class BaBState:
         Open boxes already proven by their inherited bounds at ``rho`` become leaves.
         """
         moved = 0
+        cond_rho = self.stats.get("conditional_rho")
+        if cond_rho is not None and float(rho) > float(cond_rho):
+            # conditional lbs (over box ∩ {V <= rho'}) hold only for levels <= rho': drop every
+            # decrease row's lb; the level row's lb is a plain bound and stays
+            for dtype in list(self.queues):
+                for b in self.leaves[dtype]:
+                    b.lb[:, :-1] = -math.inf
+                for b in self.queues[dtype].chunks:
+                    b.lb[:, :-1] = -math.inf
+            for b, _ in self.set_aside:
+                b.lb[:, :-1] = -math.inf
+            del self.stats["conditional_rho"]
         if self.rho is not None and float(rho) != self.rho and self.set_aside:
             # a new level: set-aside boxes are open again (bounds from scratch, float64)
             back = Boxes.cat([b for b, _ in self.set_aside])
@@ -762,7 +778,7 @@ class BranchAndBound:
         self._attack_cond: dict[float, Any] = {}
         self._attack_problem = None
         self.quad = None
-        if self.config.quadratic == "auto" and self.config.method != "ibp":
+        if self.config.quadratic in ("auto", "bounds") and self.config.method != "ibp":
             self.quad = graph.quadratic(self.config.method)
 
     # -- one level ----------------------------------------------------------------------
@@ -913,15 +929,23 @@ class BranchAndBound:
         boxes.lb = torch.where(take, lb_new, boxes.lb)
         boxes.scale = torch.where(take, S_new, boxes.scale)
 
-    def _quadratic_pass(self, state: BaBState, boxes: Boxes, idx: torch.Tensor, dtype) -> None:
+    def _quadratic_pass(
+        self, state: BaBState, boxes: Boxes, idx: torch.Tensor, dtype, rho: float
+    ) -> None:
         """Raise ``lb`` of the decrease row and the level row of ``boxes[idx]`` (in place) by
         the exact-V bounds (:mod:`lyapverify.bounds.quadratic`, float64).
+
+        With ``quadratic: auto`` and a finite ``rho``, the decrease and margin rows may also
+        take their conditional bounds over ``box ∩ {V <= rho}`` (step 5 there): what the
+        disjunction needs, valid at every level <= rho; ``stats["conditional_rho"]`` records
+        the lowest such rho so that :meth:`BaBState.reactivate` can drop them for a higher one.
 
         Their float rule is float64's: the stored scale is ``S * fp64_margin / tau(dtype)`` so
         that :func:`margins` subtracts ``fp64_margin * S``.
         """
         t0 = time.perf_counter()
-        q = self.quad.bound(boxes.lo[idx], boxes.up[idx])
+        cond = self.config.quadratic == "auto" and math.isfinite(rho)
+        q = self.quad.bound(boxes.lo[idx], boxes.up[idx], rho=rho if cond else None)
         state.stats["quadratic_domains"] = state.stats.get("quadratic_domains", 0) + len(idx)
         self._bound_s += time.perf_counter() - t0
         ratio = float(self.config.fp64_margin) / max(_tau(dtype, self.config), 1e-300)
@@ -933,6 +957,16 @@ class BranchAndBound:
             boxes.lb[idx, row] = torch.where(take, new, old)
             S = q.scale.to(boxes.scale.dtype) + (abs(self.graph.rho_graph) if row == k else 0.0)
             boxes.scale[idx, row] = torch.where(take, S * ratio, boxes.scale[idx, row])
+        if q.cond_lb is not None:
+            new, _ = _outward(q.cond_lb, q.cond_lb, boxes.lb.dtype)
+            old = boxes.lb[idx, :k]
+            take = new > old
+            if bool(take.any()):
+                prev = state.stats.get("conditional_rho")
+                state.stats["conditional_rho"] = rho if prev is None else min(float(prev), rho)
+            boxes.lb[idx, :k] = torch.where(take, new, old)
+            S = q.cond_scale.to(boxes.scale.dtype) * ratio
+            boxes.scale[idx, :k] = torch.where(take, S, boxes.scale[idx, :k])
 
     def _decide(self, boxes: Boxes, dtype: torch.dtype, offset: float):
         tau = _tau(dtype, self.config)
@@ -977,7 +1011,7 @@ class BranchAndBound:
                 sub.inter = r2.intermediate if cfg.parent_bounds else None
                 p2, n2, _ = self._decide(sub, dtype, offset)
                 if self.quad is not None and bool((~p2).any()):
-                    self._quadratic_pass(state, sub, (~p2).nonzero().reshape(-1), dtype)
+                    self._quadratic_pass(state, sub, (~p2).nonzero().reshape(-1), dtype, rho)
                     p2, n2, _ = self._decide(sub, dtype, offset)
                 done = batch.select(proven.nonzero().reshape(-1))
                 if len(done) > 0:

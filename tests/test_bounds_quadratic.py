@@ -7,6 +7,7 @@ without it, a planted violation found with it on, and fewer domains near the ori
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -159,3 +160,78 @@ def test_bad_quadratic_setting_is_one_line_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "verifier.quadratic" in err[0] and "bad.yaml" in err[0]
     off = verify_spec(tmp_path, "off", 5.0, extra_verifier=", quadratic: off")  # YAML's False
     assert main(["run", str(off), "--no-progress"]) == 0
+
+
+@pytest.mark.parametrize(
+    "which,center,width",
+    [("pendulum", 0.5, 0.3), ("quadrotor", 0.3, 0.2), ("quadrotor", 0.6, 0.4)],
+)
+def test_conditional_rows_bound_the_rows_inside_the_level_set(which, center, width):
+    """Step 5 (S-procedure): each decrease / margin row >= its conditional bound at every
+    sampled state of the box with V <= rho, on boxes that straddle the level set."""
+    p = make_problem(M=3) if which == "pendulum" else _quadrotor_problem()
+    q = ConditionGraph(p, rho_graph=0.0).quadratic()
+    g = torch.Generator().manual_seed(11)
+    scale = (p.upper - p.lower).double() / 2
+    lo, up = _random_boxes(center, width, 96, p.n, g)
+    lo, up = lo * scale, up * scale
+    p64 = p.to(dtype=torch.float64)
+    with torch.no_grad():
+        Vc = p64.lyapunov(0.5 * (lo + up))[:, 0]
+    rho = float(Vc.median())
+    b = q.bound(lo, up, rho=rho)
+    assert b.cond_lb is not None and b.cond_lb.shape == (96, 1 + 2 * p.M * p.n)
+    # lambda = 0 is the plain bound: never below it on -F
+    assert bool((b.cond_lb[:, 0] >= b.neg_F_lb - 1e-12).all())
+    cond = p64.condition_module(0.0)
+    k = 400
+    x = lo[:, None] + (up - lo)[:, None] * torch.rand(96, k, p.n, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        y = cond(x.reshape(-1, p.n)).reshape(96, k, -1)
+    inside = y[..., -1] <= rho  # V(x) - 0 <= rho
+    rows = y[..., :-1]
+    slack = 1e-9 * b.cond_scale[:, None, :]
+    ok = (rows >= b.cond_lb[:, None, :] - slack) | ~inside[..., None]
+    assert bool(ok.all())
+    assert int(inside.sum()) > 1000  # the check is not vacuous
+    # and where the plain bound on -F fails, it is stronger somewhere (the point of step 5)
+    fails = b.neg_F_lb < 0
+    if which == "quadrotor":
+        assert bool(fails.any())
+        assert bool((b.cond_lb[fails, 0] > b.neg_F_lb[fails] + 1e-9).any())
+
+
+def test_conditional_rows_are_dropped_when_the_level_rises():
+    """A tree proven at a low level with conditional rows must not prove a higher one: the
+    weakened pendulum controller is verified at rho = 1 and falsified at 12 on the same tree."""
+    s, K, P = lqr_pendulum()
+    p = make_problem(M=2, controller=WeakenedController(K))
+    graph = ConditionGraph(p, rho_graph=12.0)
+    base = dict(attack_interval=0, presplit=64, min_frontier=256)
+    bab = BranchAndBound(graph, BaBConfig(**base))
+    low, state = bab.run(1.0, progress=False)
+    assert low.status == "verified"
+    assert state.stats.get("conditional_rho") == 1.0
+    # white box: at a higher level no decrease-row lb of the old tree survives
+    probe = copy.deepcopy(state)
+    probe.reactivate(12.0, graph.rho_graph, 0.0, BaBConfig(**base))
+    assert "conditional_rho" not in probe.stats
+    for d in probe.queues:
+        for b in probe.leaves[d] + probe.queues[d].chunks:
+            assert bool(torch.isinf(b.lb[:, :-1]).all())
+    bab2 = BranchAndBound(graph, BaBConfig(**dict(base, attack_interval=4, attack_boxes=32)))
+    high, state = bab2.run(12.0, state=state, progress=False)
+    assert high.status == "falsified"
+    assert simulate_violation(p, high.counterexample["x"], 12.0) > 0
+
+
+def test_conditional_rows_agree_with_plain_exact_v_and_save_domains():
+    p = make_problem(M=2, origin_box=0.002)
+    graph = ConditionGraph(p, rho_graph=0.0)
+    base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
+    on, _ = BranchAndBound(graph, BaBConfig(**base)).run(10.0, progress=False)
+    plain, _ = BranchAndBound(graph, BaBConfig(quadratic="bounds", **base)).run(
+        10.0, progress=False
+    )
+    assert on.status == plain.status == "verified"
+    assert on.stats["domains"] <= plain.stats["domains"]

@@ -397,6 +397,7 @@ def test_rho_search_goes_below_a_level_the_frontier_cap_leaves_undecided():
         sample_check=2000,
         roa_samples=10000,
         roa_trials=1,
+        quadratic="bounds",  # with the conditional rows the capped first probe is proven
     )
     free = verify(p, max_frontier=100000, **kw)
     capped = verify(p, max_frontier=200, **kw)

@@ -1,7 +1,10 @@
 #!/usr/bin/env python3
 """Exact-V bounds (``verifier.quadratic: auto``) against CROWN alone (``off``), same run.
 
-    python tools/bench_quadratic.py [--repeat 1] [--json OUT]
+    python tools/bench_quadratic.py [--repeat 1] [--baseline off|bounds] [--json OUT]
+
+``--baseline bounds`` compares against the exact-V bounds without their conditional rows
+(``quadratic: bounds``), i.e. measures what the rows over ``box ∩ {V <= rho}`` add.
 
 Runs the shipped verify specs whose certificate is quadratic (path tracking M = 1, 2, 3, the
 LQR pendulum M = 3, and the 6-D quadrotor LQR pair M = 1), once with ``quadratic: auto`` and
@@ -74,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--specs", default=",".join(SPECS))
     ap.add_argument("--timeout", type=float, default=None, help="seconds per run")
+    ap.add_argument("--baseline", choices=("off", "bounds"), default="off")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     import torch
@@ -83,25 +87,27 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.specs.split(","):
             res = {}
-            for mode in ("auto", "off"):
+            for mode in ("auto", args.baseline):
                 spec = quadratic_spec(name, mode, Path(tmp))
                 runs = [run_one(spec, args.timeout) for _ in range(args.repeat)]
                 best = dict(runs[0])
                 best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
                 res[mode] = best
-            a, o = res["auto"], res["off"]
+            a, o = res["auto"], res[args.baseline]
             row = {
                 "spec": name,
+                "baseline": args.baseline,
                 "auto": a,
-                "off": o,
+                args.baseline: o,
                 "domain_ratio": o["domains"] / max(a["domains"], 1),
                 "time_ratio": o["verify_s"] / max(a["verify_s"], 1e-9),
             }
             rows.append(row)
             print(
                 f"{name:18s} auto: {a['status']:8s} {a['domains']:>9d} domains {a['verify_s']:7.2f} s"
-                f" | off: {o['status']:8s} {o['domains']:>9d} domains {o['verify_s']:7.2f} s"
-                f" | off/auto domains {row['domain_ratio']:.2f}x time {row['time_ratio']:.2f}x",
+                f" | {args.baseline}: {o['status']:8s} {o['domains']:>9d} domains {o['verify_s']:7.2f} s"
+                f" | {args.baseline}/auto domains {row['domain_ratio']:.2f}x"
+                f" time {row['time_ratio']:.2f}x",
                 flush=True,
             )
     if args.json:

@@ -22,6 +22,16 @@ quadratic is kept exact and only the closed-loop states are relaxed:
 4. The level row: ``V`` is convex, so its tangent plane at the (approximate) minimiser bounds
    ``min_box V`` from below.
 
+5. Conditional rows (eq:verifier_condition is a disjunction: the decrease rows are needed only
+   where ``V(x) <= rho``): for a row ``r(x) >= l(x)`` (``l`` linear for the domain margins,
+   ``-q - cross`` for ``-F``) and any ``lambda >= 0``,
+   ``r(x) >= l(x) + lambda (V(x) - rho)`` on ``box ∩ {V <= rho}``, so
+   ``min_box [l + lambda (V - rho)]`` (a concave quadratic maximisation again, the
+   S-procedure) is a lower bound of the row over the box's part inside the level set. A box
+   that straddles the level set is proven when every row's conditional bound is >= 0, without
+   splitting it along the level set's surface. ``lambda`` is tried at a few multiples of
+   ``relu(-l_min) / (V_max - rho)``; ``lambda = 0`` is the plain bound.
+
 Near the equilibrium the states graph is almost affine, ``Delta`` is ``O(w^2 + w |d|)``, and
 the bound on ``-F`` keeps ``-F``'s own ``|d|^2`` scale: boxes of width comparable to ``|d|``
 are proven. Every quantity is computed in float64; :meth:`QuadraticDecrease.bound` returns a
@@ -46,6 +56,10 @@ class QuadraticBounds:
     neg_F_lb: torch.Tensor
     V_lb: torch.Tensor
     scale: torch.Tensor
+    # with a level rho: lower bounds of the rows [-F, margins of x_{k+1..k+M}] ([B, 1 + 2 M n],
+    # the condition graph's order) over box ∩ {V <= rho}, and their magnitude scale
+    cond_lb: torch.Tensor | None = None
+    cond_scale: torch.Tensor | None = None
 
 
 def concave_box_max(
@@ -125,6 +139,9 @@ class QuadraticDecrease:
         *,
         method: str = "crown",
         iters: int = 50,
+        lower: torch.Tensor | None = None,
+        upper: torch.Tensor | None = None,
+        lambdas: Sequence[float] = (0.5, 1.0, 2.0, 4.0),
     ):
         self.states = states
         self.M = len(sigma)
@@ -139,9 +156,20 @@ class QuadraticDecrease:
         self.alpha = float(alpha)
         self.method = method
         self.iters = int(iters)
+        # X of the condition graph's margin rows (x_{k+i} - lower, upper - x_{k+i})
+        self.lower = (
+            None if lower is None else torch.as_tensor(lower, dtype=f64, device=dev).reshape(-1)
+        )
+        self.upper = (
+            None if upper is None else torch.as_tensor(upper, dtype=f64, device=dev).reshape(-1)
+        )
+        self.lambdas = tuple(float(v) for v in lambdas)
 
-    def bound(self, lo: torch.Tensor, up: torch.Tensor) -> QuadraticBounds:
-        """``lo, up: [B, n]`` (any float dtype; bounded in float64) -> :class:`QuadraticBounds`."""
+    def bound(
+        self, lo: torch.Tensor, up: torch.Tensor, rho: float | None = None
+    ) -> QuadraticBounds:
+        """``lo, up: [B, n]`` (any float dtype; bounded in float64) -> :class:`QuadraticBounds`;
+        with ``rho`` (and ``lower``/``upper`` given) also the conditional rows (step 5)."""
         f64 = torch.float64
         lo, up = lo.to(f64), up.to(f64)
         B, n, M = lo.shape[0], self.n, self.M
@@ -181,4 +209,72 @@ class QuadraticDecrease:
         scale = 1.0 + (vz * s).sum(dim=1) + v0 + (cross * s).sum(dim=1)
         if res.magnitude is not None:
             scale = torch.maximum(scale, res.magnitude.to(f64).reshape(-1))
-        return QuadraticBounds(neg_F_lb=-F_ub, V_lb=V_lb.clamp(min=0.0), scale=scale)
+        out = QuadraticBounds(neg_F_lb=-F_ub, V_lb=V_lb.clamp(min=0.0), scale=scale)
+        if rho is not None and self.lower is not None and self.upper is not None:
+            V_ub = v0  # >= max_box V (interval bound)
+            quad = (H, g, c, (cross * s).sum(dim=1))
+            out.cond_lb, out.cond_scale = self._conditional(
+                lo, up, float(rho), quad, (lA, lb, uA, ub), -F_ub, V_ub, scale
+            )
+        return out
+
+    def _conditional(self, lo, up, rho, quad, lin, neg_F_lb, V_ub, scale):
+        """Step 5: ``([B, 1 + 2 M n], [B, 1 + 2 M n])`` conditional lower bounds and scales."""
+        B, n, M = lo.shape[0], self.n, self.M
+        H, g, c, cross = quad
+        lA, lb, uA, ub = lin  # [B, M, n, n], [B, M, n]
+        Q, Qx = self.Q, self.Q @ self.x_eq
+        v0 = float(self.x_eq @ Qx)
+        # margin rows r = a x + b (lower bounds), in the condition graph's order per step:
+        # x_{k+i} - lower (n rows), then upper - x_{k+i} (n rows)
+        a = torch.stack([lA, -uA], dim=2).reshape(B, 2 * M * n, n)
+        b = torch.stack([lb - self.lower, self.upper - ub], dim=2).reshape(B, 2 * M * n)
+        m, r = 0.5 * (lo + up), 0.5 * (up - lo)
+        plain = (a * m[:, None]).sum(2) - (a.abs() * r[:, None]).sum(2) + b  # min_box a x + b
+        gap = (V_ub - rho).clamp(min=1e-12)  # [B]
+        best = plain.clone()
+        lam_used = torch.zeros_like(plain)
+        todo = (plain < 0).nonzero()  # (box, row) pairs the plain bound does not prove
+        if len(todo) > 0:
+            bi, ri = todo[:, 0], todo[:, 1]
+            ai, bb = a[bi, ri], b[bi, ri]
+            lam0 = -plain[bi, ri] / gap[bi]
+            lo_i, up_i = lo[bi], up[bi]
+            for f in self.lambdas:
+                lam = f * lam0  # [T]
+                # min_box a x + b + lam (V - rho) = -max_box[-lam x^T Q x + (2 lam Q x* - a) x]
+                #                                    + b + lam x*^T Q x* - lam rho
+                Hh = -lam[:, None, None] * Q
+                gg = 2.0 * lam[:, None] * Qx - ai
+                cm = concave_box_max(Hh, gg, torch.zeros_like(lam), lo_i, up_i, self.iters)
+                val = -cm + bb + lam * (v0 - rho)
+                take = val > best[bi, ri]
+                best[bi[take], ri[take]] = val[take]
+                lam_used[bi[take], ri[take]] = lam[take]
+        # -F: -F >= -(q + cross); min_box[-q - cross + lam (V - rho)]
+        #   = -max_box[x^T (H - lam Q) x + (g + 2 lam Q x*) x + c - lam x*^T Q x*] - cross - lam rho
+        bestF, lamF = neg_F_lb.clone(), torch.zeros_like(neg_F_lb)
+        fi = (neg_F_lb < 0).nonzero().reshape(-1)
+        if len(fi) > 0:
+            lam0 = -neg_F_lb[fi] / gap[fi]
+            for f in self.lambdas:
+                lam = f * lam0
+                qm = quadratic_box_max(
+                    H[fi] - lam[:, None, None] * Q,
+                    g[fi] + 2.0 * lam[:, None] * Qx,
+                    c[fi] - lam * v0,
+                    lo[fi],
+                    up[fi],
+                    self.iters,
+                )
+                val = -qm - cross[fi] - lam * rho
+                take = val > bestF[fi]
+                bestF[fi[take]] = val[take]
+                lamF[fi[take]] = lam[take]
+        cond = torch.cat([bestF[:, None], best], dim=1)
+        lam_all = torch.cat([lamF[:, None], lam_used], dim=1)
+        xmax = torch.maximum(lo.abs(), up.abs())
+        lin_mag = (a.abs() * xmax[:, None]).sum(2) + b.abs()  # |a x| + |b| on the box
+        mag = torch.cat([scale[:, None], scale[:, None] + lin_mag], dim=1)
+        cond_scale = mag + lam_all * (V_ub + abs(rho) + abs(v0))[:, None]
+        return cond, cond_scale

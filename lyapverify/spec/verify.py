@@ -238,7 +238,9 @@ class VerifierSpec(StrictModel):
     rho_rtol: PositiveFloat = 0.01  # rho: auto stops when (hi - lo) <= rho_rtol * hi
     sample_check: int = 10_000  # float64 samples re-checked after a proof (0: off)
     threads: int = 1  # torch CPU threads of `lyapverify run` (OpenMP spinning hurts shared CPUs)
-    quadratic: Literal["auto", "off"] = "auto"  # exact-V bounds when V is quadratic
+    # exact-V bounds when V is quadratic: auto (with conditional rows over box ∩ {V <= rho}),
+    # bounds (exact-V bounds only), off
+    quadratic: Literal["auto", "bounds", "off"] = "auto"
 
     @field_validator(
         "batch_size",

@@ -1,0 +1,134 @@
+"""tools/train_quadrotor2d.py (the quadrotor's PGD + volume-target recipe) and the trained
+quadrotor specs it writes (specs/quadrotor2d_M<M>.yaml)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+import torch
+from conftest import REPO
+from test_verify_spec import _sublevel_points
+
+from lyapverify.attack import find_counterexamples, recheck_by_simulation
+from lyapverify.problem import problem_from_spec
+from lyapverify.spec import load_spec
+from lyapverify.systems import system_class
+
+TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
+
+
+def _tool():
+    path = REPO / "tools" / "train_quadrotor2d.py"
+    spec = importlib.util.spec_from_file_location("train_quadrotor2d", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_biased_pairs_hold_the_saturated_linear_gain_exactly_over_X():
+    tool = _tool()
+    system = system_class("quadrotor2d")({})
+    g = torch.Generator().manual_seed(0)
+    K = torch.randn(2, 6, generator=g)
+    ctrl = tool.biased_pair_controller(system, K, 8, 1.0, g)
+    lo, up = system.domain_lower.reshape(-1).float(), system.domain_upper.reshape(-1).float()
+    x = lo + (up - lo) * torch.rand(20000, 6, generator=g)
+    want = torch.clamp(system.u_eq.reshape(1, -1) - x @ K.T, system.u_lower, system.u_upper)
+    # the 4 free units start with output weights 1e-4: the gain is exact up to them
+    assert torch.allclose(ctrl(x), want.float(), atol=5e-3)
+    # no kink of the pairs inside X: the pre-activations of units 0..3 stay positive
+    pre = x @ ctrl.net.layers[0].weight[:4].T + ctrl.net.layers[0].bias[:4]
+    assert bool((pre > 0).all())
+
+
+def test_bias_below_one_puts_kinks_inside_X():
+    """The check above can fail: with bias 0.3 some pair pre-activation changes sign on X."""
+    tool = _tool()
+    system = system_class("quadrotor2d")({})
+    g = torch.Generator().manual_seed(0)
+    K = torch.randn(2, 6, generator=g)
+    ctrl = tool.biased_pair_controller(system, K, 8, 0.3, g)
+    lo, up = system.domain_lower.reshape(-1).float(), system.domain_upper.reshape(-1).float()
+    x = lo + (up - lo) * torch.rand(20000, 6, generator=g)
+    pre = x @ ctrl.net.layers[0].weight[:4].T + ctrl.net.layers[0].bias[:4]
+    assert bool((pre < 0).any())
+
+
+def test_tool_writes_a_loadable_verify_spec(tmp_path):
+    tool = _tool()
+    rc = tool.main(
+        [
+            "--steps",
+            "2",
+            "--quiet",
+            "--models",
+            str(tmp_path / "m"),
+            "--spec",
+            str(tmp_path / "q.yaml"),
+        ]
+    )
+    assert rc == 0
+    meta = json.loads((tmp_path / "m" / "train.json").read_text())
+    assert meta["step"] in (0, 1) and meta["volume"] >= 0
+    p = problem_from_spec(load_spec(tmp_path / "q.yaml").model)
+    assert p.M == 1 and p.rho == pytest.approx(0.8)
+    assert hasattr(p.lyapunov, "Q")  # quadratic: the exact-V bounds apply
+
+
+@pytest.mark.parametrize("spec_file", TRAINED, ids=lambda f: f.stem)
+def test_trained_quadrotor_spec_has_no_counterexample_in_its_sublevel_set(spec_file):
+    if not spec_file.is_file():
+        pytest.skip("spec not shipped")
+    spec = load_spec(spec_file).model
+    p = problem_from_spec(spec)
+    x = _sublevel_points(p, 50_000, seed=7)
+    assert len(x) > 10_000
+    assert not bool(recheck_by_simulation(p, x).confirmed.any())
+    # above the sampled clean level of training, PGD falsifies (the check can fail)
+    meta = json.loads((spec_file.parents[1] / "models" / spec_file.stem / "train.json").read_text())
+    high = max(1.25 * meta["clean_level"], 1.1 * p.rho)
+    assert len(find_counterexamples(p.with_rho(high), seed=0)) > 0
+
+
+@pytest.mark.slow
+def test_trained_quadrotor_M1_spec_verifies():
+    from lyapverify import verify
+
+    f = REPO / "specs" / "quadrotor2d_M1.yaml"
+    if not f.is_file():
+        pytest.skip("spec not shipped")
+    r = verify(f, roa_samples=100_000, roa_trials=1)
+    assert r.status == "verified" and r.roa["volume"] > 40
+
+
+def test_uncontrolled_rows_are_the_position_euler_steps():
+    tool = _tool()
+    system = system_class("quadrotor2d")({})
+    dt = float(system.params["dt"])
+    assert tool.uncontrolled_rows(system) == [(0, 3, dt), (1, 4, dt), (2, 5, dt)]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_face_level_is_the_exit_qp_minimum(seed):
+    """face_level against cvxpy on min x^T Q x s.t. x_j + k x_v >= h, x_j <= h (both cases:
+    the half-space minimiser inside or beyond the face, by scaling Q's (j, j) entry)."""
+    import cvxpy as cp
+    import numpy as np
+
+    tool = _tool()
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    Q = A @ A.T + 0.5 * torch.eye(6, dtype=torch.float64)
+    Q[1, 1] += 5.0 * seed  # larger seeds push the minimiser beyond x_1 = h
+    j, v, k, h = 1, 4, 0.05, torch.tensor(0.75, dtype=torch.float64)
+    x = cp.Variable(6)
+    Qn = Q.numpy()
+    prob = cp.Problem(
+        cp.Minimize(cp.quad_form(x, 0.5 * (Qn + Qn.T))), [x[j] + k * x[v] >= 0.75, x[j] <= 0.75]
+    )
+    prob.solve()
+    want = float(prob.value)
+    got = float(tool.face_level(Q, j, v, k, h))
+    assert np.isclose(got, want, rtol=1e-4, atol=1e-7), (got, want)

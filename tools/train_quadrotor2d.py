@@ -1,0 +1,401 @@
+#!/usr/bin/env python3
+"""Train the 2D quadrotor's controller (one hidden layer of 8, LeakyReLU) and quadratic
+certificate by PGD falsification with an explicit volume target; write the pair to
+``models/quadrotor2d_M<M>/`` and the spec that verifies it to ``specs/quadrotor2d_M<M>.yaml``.
+
+The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
+
+- **init**: the LQR reference pair of ``specs/quadrotor2d_lqr_M1.yaml`` (gain K, V = x^T P x
+  scaled so that its proven level is 1). The controller holds ``u* - K x`` in two biased
+  LeakyReLU pairs ``(leaky(-Kx + c) - leaky(Kx + c)) / 2`` with ``c = bias * max_X |K x|``, so
+  that it is exactly linear over X at the start and its kinks sit far from x*; the other 4
+  units start near zero.
+- **stability** (eq:stability_loss with margins): ``relu(min(1 + delta - V(x),
+  relu(F(x)) + relu(e(x) + exit_margin)))`` on uniform states and the PGD buffer, with F the
+  M-step decrease at training alpha and ``e`` the largest exit of ``x_{k+1..k+M}`` from X in
+  units of X's half widths (signed: negative inside). Training at level ``1 + delta`` and
+  ``exit_margin`` inside X leave the verifier room at level ``--rho`` <= 1.
+- **PGD**: every 10 steps, sign-gradient ascent from uniform starts on ``min(1 + delta - V,
+  max(F / V, 10 e))`` (the signed exit gives a gradient towards the faces of X); violators
+  join the buffer.
+- **volume**: :func:`lyapverify.synthesis.losses.size_loss` with target ``--target`` at level
+  1, weighted by ``lambda``; every 100 steps ``lambda`` grows x1.3 while the sampled condition
+  holds up to level 1 and halves when it does not.
+- **local**: the linearisation at x* keeps a contraction rate 0.02
+  (``relu(eig(C^-1 G C^-T))``, the ``train.local`` linear loss).
+- **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give the sampled
+  clean level; the pair with the largest volume below min(clean level, 1) is kept.
+
+Seeded and single-threaded by default, so a run repeats exactly on the same machine.
+
+usage: python tools/train_quadrotor2d.py [--M 1] [--steps 8000] [--rho 0.8] [--seed 0]
+       then: lyapverify run specs/quadrotor2d_M1.yaml
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from lyapverify import nets  # noqa: E402
+from lyapverify.certificate import closed_loop_step  # noqa: E402
+from lyapverify.synthesis.losses import size_loss  # noqa: E402
+from lyapverify.synthesis.models import linearise  # noqa: E402
+from lyapverify.synthesis.runner import export_models  # noqa: E402
+from lyapverify.systems import system_class  # noqa: E402
+
+SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Remark 6.3)
+VOLUME_X = 1.5 * 1.5 * math.pi * 8 * 8 * 6  # |X| of the quadrotor, ~2714.3
+
+
+def biased_pair_controller(
+    system, K: torch.Tensor, hidden: int, bias: float, g=None
+) -> nets.Controller:
+    """``sat(u* - K x)`` exactly over X, held by biased LeakyReLU pairs (units 0..2m-1);
+    the other units' small random weights come from ``g`` (default: torch's global RNG)."""
+    m, n = K.shape
+    if hidden < 2 * m:
+        raise ValueError(f"hidden width must be at least {2 * m}")
+    net = nets.MLP(n, [hidden], m, "leaky_relu", 0.01)
+    ctrl = nets.Controller(net, system.x_eq, system.u_eq, system.u_lower, system.u_upper)
+    hw = torch.maximum(
+        (system.domain_upper - system.x_eq).abs(), (system.domain_lower - system.x_eq).abs()
+    )
+    c = bias * (K.abs() @ hw.reshape(-1).to(K.dtype))  # [m]: |K x| < c on X
+    W1, b1 = torch.zeros(hidden, n), torch.zeros(hidden)
+    W2 = torch.zeros(m, hidden)
+    W1[:m], W1[m : 2 * m] = -K, K
+    b1[: 2 * m] = torch.cat([c, c])
+    eye = 0.5 * torch.eye(m)
+    W2[:, :m], W2[:, m : 2 * m] = eye, -eye  # (h+ - h-) / 2 = -K x while |K x| < c
+    W1[2 * m :] = 0.01 * torch.randn(hidden - 2 * m, n, generator=g)
+    b1[2 * m :] = 0.5
+    W2[:, 2 * m :] = 1e-4 * torch.randn(m, hidden - 2 * m, generator=g)
+    with torch.no_grad():
+        lin1, lin2 = net.layers[0], net.layers[2]
+        lin1.weight.copy_(W1)
+        lin1.bias.copy_(b1)
+        lin2.weight.copy_(W2)
+        lin2.bias.zero_()
+    return ctrl
+
+
+def add_clip_units(
+    ctrl: nets.Controller, system, K: torch.Tensor, j: int, units: tuple[int, int], margin: float
+) -> None:
+    """Two LeakyReLU units that clip the linear closed loop's next state ``x+_j = c x`` into
+    ``[lo_j + margin, up_j - margin]`` of X (a rate limit): ``u += B_j^+ (relu(-c x - b) -
+    relu(c x - b))`` with ``B_j^+ = B_j^T / |B_j|^2`` (B, c of the linearisation at x*)."""
+    A, B = (torch.as_tensor(t, dtype=torch.float32) for t in linearise(system))
+    c = (A - B @ K)[j]  # [n]: x+_j of the linear loop (exact when x+_j is linear in u)
+    lo = float(system.domain_lower.reshape(-1)[j]) + margin
+    up = float(system.domain_upper.reshape(-1)[j]) - margin
+    pinv = B[j] / (B[j] @ B[j])  # [m]
+    a, b = units
+    with torch.no_grad():
+        lin1, lin2 = ctrl.net.layers[0], ctrl.net.layers[2]
+        lin1.weight[a], lin1.bias[a] = c, -up  # relu(c x - up): the excess above up
+        lin1.weight[b], lin1.bias[b] = -c, lo  # relu(lo - c x): the shortfall below lo
+        lin2.weight[:, a], lin2.weight[:, b] = -pinv, pinv
+
+
+def uncontrolled_rows(system, samples: int = 256) -> list[tuple[int, int, float]]:
+    """``(j, v, k)`` for each next-state row that is exactly ``x_j + k x_v`` for all x, u
+    (the quadrotor's x, z, theta: Euler steps of the positions), checked on random states."""
+    A, _ = linearise(system)
+    g = torch.Generator().manual_seed(0)
+    lo, up = system.domain_lower.reshape(-1).double(), system.domain_upper.reshape(-1).double()
+    x = lo + (up - lo) * torch.rand(samples, lo.numel(), generator=g, dtype=torch.float64)
+    ul, uu = system.u_lower.reshape(-1).double(), system.u_upper.reshape(-1).double()
+    u = ul + (uu - ul) * torch.rand(samples, ul.numel(), generator=g, dtype=torch.float64)
+    y = system.double().step(x, u)
+    system.float()
+    rows = []
+    for j in range(lo.numel()):
+        a = torch.as_tensor(A[j])
+        others = [i for i in range(lo.numel()) if i != j and abs(float(a[i])) > 0]
+        exact = torch.allclose(y[:, j], x @ a, atol=1e-12)
+        if exact and abs(float(a[j]) - 1.0) < 1e-12 and len(others) == 1:
+            rows.append((j, others[0], float(a[others[0]])))
+    return rows
+
+
+def face_level(Q: torch.Tensor, j: int, v: int, k: float, h: torch.Tensor) -> torch.Tensor:
+    """``min {x^T Q x : x_j + k x_v >= h, x_j <= h}`` (x* = 0; X's other faces ignored, so a
+    lower bound on the level at which ``x+_j = x_j + k x_v`` leaves ``x_j <= h``). If the
+    minimiser over the half-space has ``x_j <= h`` it is ``h^2 / (a^T Q^-1 a)``; else it lies
+    on the face ``x_j = h`` with ``k x_v >= 0``: the 2x2 Schur complement S of (j, v)."""
+    n = Q.shape[0]
+    a = torch.zeros(n, dtype=Q.dtype)
+    a[j], a[v] = 1.0, k
+    Qi_a = torch.linalg.solve(Q, a)
+    s = a @ Qi_a
+    inside = h * Qi_a[j] / s <= h  # the half-space minimiser's x_j
+    rest = [i for i in range(n) if i not in (j, v)]
+    J = torch.tensor([j, v])
+    Rr = torch.tensor(rest)
+    S = Q[J][:, J] - Q[J][:, Rr] @ torch.linalg.solve(Q[Rr][:, Rr], Q[Rr][:, J])
+    v_star = -S[0, 1] * h / S[1, 1]  # best x_v on the face, unconstrained
+    on_face = torch.where(
+        v_star * k >= 0, h * h * (S[0, 0] - S[0, 1] ** 2 / S[1, 1]), h * h * S[0, 0]
+    )
+    return torch.where(inside, h * h / s, on_face)
+
+
+class Trainer:
+    """Controller, V, the PGD buffer and the training terms (shapes: ``x: [B, 6]``)."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.a = args
+        self.M, self.sigma = args.M, SIGMA[args.M]
+        self.g = torch.Generator().manual_seed(args.seed)
+        torch.manual_seed(args.seed)
+        ref = yaml.safe_load((REPO / "specs" / "quadrotor2d_lqr_M1.yaml").read_text())
+        self.system = system_class("quadrotor2d")({})
+        self.lo = self.system.domain_lower.reshape(-1).float()
+        self.up = self.system.domain_upper.reshape(-1).float()
+        self.hw = (self.up - self.lo) / 2
+        K = torch.tensor(ref["controller"]["K"], dtype=torch.float32)
+        P = (torch.tensor(ref["lyapunov"]["P"], dtype=torch.float32) / float(ref["rho"])).double()
+        self.controller = biased_pair_controller(self.system, K, args.hidden, args.bias)
+        for k, name in enumerate(args.clip):
+            j = list(self.system.state_names).index(name)
+            add_clip_units(
+                self.controller, self.system, K, j, (4 + 2 * k, 5 + 2 * k), args.clip_margin
+            )
+        self.V = nets.QuadraticLyapunov.from_matrix(P.numpy(), self.system.x_eq, eps=0.0)
+        self.V.eps.fill_(1e-3 * float(torch.linalg.eigvalsh(P).min()))
+        self.lyapunov, self.lower, self.upper = self.V, self.lo, self.up  # for export_models
+        self.params = [*self.controller.parameters(), self.V.R]
+        self.opt = torch.optim.Adam(self.params, lr=args.lr)
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, args.lr_decay_every, args.lr_decay)
+        self.buffer = torch.zeros(0, 6)
+        self.faces = uncontrolled_rows(self.system)  # [(j, v, k)]: x+_j = x_j + k x_v
+
+    def uniform(self, k: int) -> torch.Tensor:
+        return self.lo + (self.up - self.lo) * torch.rand(k, 6, generator=self.g)
+
+    def terms(self, x: torch.Tensor, alpha: float):
+        """``(V(x), F(x), e(x))``, each ``[B]``: eq:verifier_condition's F with weights sigma
+        and ``alpha``; ``e`` the largest signed exit of ``x_{k+1..k+M}`` (half widths)."""
+        V0 = self.V(x)[:, 0]
+        xi, w, e = x, 0.0, None
+        for i in range(self.M):
+            xi = closed_loop_step(self.system, self.controller, xi)
+            w = w + self.sigma[i] / self.M * self.V(xi)[:, 0]
+            ei = torch.maximum((xi - self.up) / self.hw, (self.lo - xi) / self.hw).amax(1)
+            e = ei if e is None else torch.maximum(e, ei)
+        return V0, w - (1 - alpha) * V0, e
+
+    def stability(self, x: torch.Tensor) -> torch.Tensor:
+        """eq:stability_loss with the level margin ``delta`` and the exit margin: ``[B]``."""
+        V0, F, e = self.terms(x, self.a.alpha_train)
+        viol = torch.relu(F) + torch.relu(e + self.a.exit_margin)
+        return torch.relu(torch.minimum(1.0 + self.a.delta - V0, viol))
+
+    def pgd(self, k: int, steps: int) -> torch.Tensor:
+        """``[k, 6]`` states after sign-gradient ascent on the signed violation."""
+        x = self.uniform(k)
+        for j in range(steps):
+            x.requires_grad_(True)
+            V0, F, e = self.terms(x, 0.001)
+            obj = torch.minimum(
+                1.0 + self.a.delta - V0, torch.maximum(F / V0.clamp_min(1e-4), 10 * e)
+            )
+            (gr,) = torch.autograd.grad(obj.sum(), x)
+            step = 0.05 * (1 - j / steps) + 0.002
+            x = torch.minimum(
+                torch.maximum(x.detach() + step * (self.up - self.lo) * gr.sign(), self.lo), self.up
+            )
+        return x.detach()
+
+    def face_levels(self) -> torch.Tensor:
+        """``[J]``: for each row with ``x+_j = x_j + k x_v`` (no control), the smallest V at
+        which x+_j leaves X from inside X (see :func:`face_level`). The violating states
+        form a sliver along X's face that PGD rarely hits."""
+        Q = self.V.Q()
+        h = torch.minimum(self.up, -self.lo)
+        return torch.stack([face_level(Q, j, v, k, h[j]) for j, v, k in self.faces])
+
+    def local(self) -> torch.Tensor:
+        """``sum relu(eig(C^-1 G C^-T))`` at x* for contraction 0.02 (``train.local`` linear)."""
+        x0 = self.system.x_eq.reshape(1, -1).float()
+        A = torch.autograd.functional.jacobian(
+            lambda z: closed_loop_step(self.system, self.controller, z), x0, create_graph=True
+        ).reshape(6, 6)
+        Q = self.V.Q()
+        G, Ai = -(1 - 0.02) * Q, torch.eye(6)
+        for i in range(self.M):
+            Ai = A @ Ai
+            G = G + self.sigma[i] / self.M * (Ai.T @ Q @ Ai)
+        C = torch.linalg.cholesky(Q)
+        S = torch.linalg.solve_triangular(C, G, upper=False)
+        S = torch.linalg.solve_triangular(C, S.T, upper=False)
+        return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.T))).sum()
+
+    def evaluate(self, n: int = 400_000) -> tuple[float, float]:
+        """``(sampled clean level, |X| x fraction with V < min(level, 1))`` at alpha 0.001
+        (sampled: the face slivers of :meth:`face_levels` are reported apart)."""
+        xu = self.uniform(n)
+        xs = torch.cat([xu, self.pgd(16384, 60)])
+        with torch.no_grad():
+            V0, F, e = self.terms(xs, 0.001)
+            far = (xs.abs() / self.hw).amax(1) > 0.01  # outside the origin box
+            bad = ((F > 0) | (e > 0)) & far
+            clean = float(V0[bad].min()) if bool(bad.any()) else math.inf
+            vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
+        return clean, vol
+
+    def train(self) -> dict:
+        a, lam = self.a, self.a.volume_weight
+        best: dict = {"volume": -1.0}
+        t0 = time.perf_counter()
+        log = []
+        for step in range(a.steps):
+            if step % 10 == 0:
+                xp = self.pgd(4096, 20)
+                with torch.no_grad():
+                    hit = self.stability(xp) > 0
+                self.buffer = torch.cat([self.buffer, xp[hit]])[-60000:]
+            xb = self.uniform(4096)
+            if len(self.buffer):
+                pick = torch.randint(0, len(self.buffer), (4096,), generator=self.g)
+                xb = torch.cat([xb, self.buffer[pick]])
+            l_stab = a.stability_weight * self.stability(xb).mean()
+            l_vol = size_loss(self.V(self.uniform(16384))[:, 0], 1.0, a.target)
+            l_face = torch.relu(1.0 + a.delta - self.face_levels()).sum()
+            loss = l_stab + lam * l_vol + a.local_weight * self.local() + a.face_weight * l_face
+            self.opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.params, 1.0)
+            self.opt.step()
+            self.sched.step()
+            if step % 100 == 0 or step == a.steps - 1:
+                clean, vol = self.evaluate()
+                lam = lam * 1.3 if clean >= 1.0 else lam / 2
+                face = float(self.face_levels().detach().min())
+                row = {
+                    "step": step,
+                    "clean_level": clean,
+                    "face_level": face,
+                    "volume": vol,
+                    "seconds": time.perf_counter() - t0,
+                }
+                log.append(row)
+                if vol > best["volume"]:
+                    best = {**row, "controller": _copy(self.controller), "lyapunov": _copy(self.V)}
+                if not a.quiet:
+                    print(
+                        f"step {step}: clean level {clean:.3f} (faces {face:.3f}), sampled volume {vol:.1f}, "
+                        f"best {best['volume']:.1f}, {row['seconds']:.0f} s",
+                        flush=True,
+                    )
+        best["log"], best["train_seconds"] = log, time.perf_counter() - t0
+        return best
+
+
+def _copy(mod: torch.nn.Module) -> dict:
+    return {k: v.detach().clone() for k, v in mod.state_dict().items()}
+
+
+def command_line(a: argparse.Namespace) -> str:
+    """The arguments that differ from the defaults (``--models``/``--spec`` left out)."""
+    ref = vars(parser().parse_args([]))
+    parts = []
+    for k, v in vars(a).items():
+        if k in ("models", "spec", "quiet") or v == ref[k]:
+            continue
+        flag = "--" + k.replace("_", "-")
+        parts.append(f"{flag} {' '.join(map(str, v))}" if isinstance(v, list) else f"{flag} {v}")
+    return " ".join(["python tools/train_quadrotor2d.py", *parts])
+
+
+def spec_text(M: int, rho: float, hidden: int, note: str, command: str) -> str:
+    return (
+        f"# 2D quadrotor, trained pair (M = {M}): controller one hidden layer of {hidden} "
+        "(LeakyReLU), V = x^T P x.\n"
+        f"# Written by `{command}` ({note});\n"
+        "# proven with the exact-V bounds (docs/synthesis.md, 2D quadrotor).\n"
+        "task: verify\n"
+        "system: {name: quadrotor2d}\n"
+        f"controller: {{state_dict: ../models/quadrotor2d_M{M}/controller.pt, hidden: [{hidden}], "
+        "activation: leaky_relu}\n"
+        f"lyapunov: {{type: quadratic, state_dict: ../models/quadrotor2d_M{M}/lyapunov.pt}}\n"
+        f"condition: {{M: {M}, sigma: {SIGMA[M]}, alpha: 0.001, origin_box: 0.01, tolerance: 0.0}}\n"
+        f"rho: {rho}\n"
+        "verifier: {method: crown, timeout: 1800}\n"
+        "roa: {samples: 1000000, trials: 10}\n"
+        "seed: 0\n"
+    )
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--M", type=int, default=1, choices=(1, 2, 3))
+    ap.add_argument("--steps", type=int, default=8000)
+    ap.add_argument("--rho", type=float, default=0.8, help="level written into the verify spec")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hidden", type=int, default=8)
+    ap.add_argument("--bias", type=float, default=1.0, help="pair bias, x max_X |K x|")
+    ap.add_argument(
+        "--clip",
+        nargs="*",
+        default=["theta_dot"],
+        help="state names whose next value the free units start clipping into X (e.g. theta_dot)",
+    )
+    ap.add_argument("--clip-margin", type=float, default=0.1)
+    ap.add_argument("--lr", type=float, default=3e-3)
+    ap.add_argument("--lr-decay", type=float, default=0.7, help="x lr every --lr-decay-every")
+    ap.add_argument("--lr-decay-every", type=int, default=1000)
+    ap.add_argument("--target", type=float, default=0.12, help="volume target, fraction of X")
+    ap.add_argument("--volume-weight", type=float, default=0.01, help="initial lambda")
+    ap.add_argument("--stability-weight", type=float, default=10.0)
+    ap.add_argument("--local-weight", type=float, default=100.0)
+    ap.add_argument("--face-weight", type=float, default=0.0, help="exact face exits (x, z, theta)")
+    ap.add_argument("--delta", type=float, default=0.2, help="training level 1 + delta")
+    ap.add_argument("--exit-margin", type=float, default=0.01, help="half widths of X")
+    ap.add_argument("--alpha-train", type=float, default=0.01)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--models", type=Path, default=None, help="default models/quadrotor2d_M<M>")
+    ap.add_argument("--spec", type=Path, default=None, help="default specs/quadrotor2d_M<M>.yaml")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    torch.set_num_threads(a.threads)
+    trainer = Trainer(a)
+    best = trainer.train()
+    out = a.models or REPO / "models" / f"quadrotor2d_M{a.M}"
+    trainer.controller.load_state_dict(best.pop("controller"))
+    trainer.V.load_state_dict(best.pop("lyapunov"))
+    best["onnx_check"] = export_models(trainer, out)  # controller/lyapunov .pt and .onnx
+    meta = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, **best}
+    (out / "train.json").write_text(json.dumps(meta, indent=1))
+    spec = a.spec or REPO / "specs" / f"quadrotor2d_M{a.M}.yaml"
+    note = f"seed {a.seed}, {a.steps} steps, {best['train_seconds']:.0f} s"
+    text = spec_text(a.M, a.rho, a.hidden, note, command_line(a))
+    if a.models is not None:  # the spec points at the models written here
+        text = text.replace(f"../models/quadrotor2d_M{a.M}", str(out.resolve()))
+    spec.write_text(text)
+    print(
+        f"best at step {best['step']}: sampled clean level {best['clean_level']:.3f} (faces "
+        f"{best['face_level']:.3f}), sampled "
+        f"volume {best['volume']:.1f} of {VOLUME_X:.1f}; wrote {out} and {spec}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
