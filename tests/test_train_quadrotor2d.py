@@ -27,32 +27,32 @@ def _tool():
     return mod
 
 
-def test_biased_pairs_hold_the_saturated_linear_gain_exactly_over_X():
+def _pairs(bias):
+    """A biased-pair controller for a random gain, ``x: [20000, 6]`` uniform in X, and the
+    pre-activations of its pair units 0..3 there."""
     tool = _tool()
     system = system_class("quadrotor2d")({})
     g = torch.Generator().manual_seed(0)
     K = torch.randn(2, 6, generator=g)
-    ctrl = tool.biased_pair_controller(system, K, 8, 1.0, g)
+    ctrl = tool.biased_pair_controller(system, K, 8, bias, g)
     lo, up = system.domain_lower.reshape(-1).float(), system.domain_upper.reshape(-1).float()
     x = lo + (up - lo) * torch.rand(20000, 6, generator=g)
+    pre = x @ ctrl.net.layers[0].weight[:4].T + ctrl.net.layers[0].bias[:4]
+    return system, K, ctrl, x, pre
+
+
+def test_biased_pairs_hold_the_saturated_linear_gain_exactly_over_X():
+    system, K, ctrl, x, pre = _pairs(1.0)
     want = torch.clamp(system.u_eq.reshape(1, -1) - x @ K.T, system.u_lower, system.u_upper)
     # the 4 free units start with output weights 1e-4: the gain is exact up to them
     assert torch.allclose(ctrl(x), want.float(), atol=5e-3)
     # no kink of the pairs inside X: the pre-activations of units 0..3 stay positive
-    pre = x @ ctrl.net.layers[0].weight[:4].T + ctrl.net.layers[0].bias[:4]
     assert bool((pre > 0).all())
 
 
 def test_bias_below_one_puts_kinks_inside_X():
     """The check above can fail: with bias 0.3 some pair pre-activation changes sign on X."""
-    tool = _tool()
-    system = system_class("quadrotor2d")({})
-    g = torch.Generator().manual_seed(0)
-    K = torch.randn(2, 6, generator=g)
-    ctrl = tool.biased_pair_controller(system, K, 8, 0.3, g)
-    lo, up = system.domain_lower.reshape(-1).float(), system.domain_upper.reshape(-1).float()
-    x = lo + (up - lo) * torch.rand(20000, 6, generator=g)
-    pre = x @ ctrl.net.layers[0].weight[:4].T + ctrl.net.layers[0].bias[:4]
+    *_, pre = _pairs(0.3)
     assert bool((pre < 0).any())
 
 
