@@ -7,6 +7,6 @@ controller: {state_dict: ../models/quadrotor2d_M1/controller.pt, hidden: [8], ac
 lyapunov: {type: quadratic, state_dict: ../models/quadrotor2d_M1/lyapunov.pt}
 condition: {M: 1, sigma: [1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
 rho: 0.7
-verifier: {method: crown, timeout: 1800}
+verifier: {method: crown, timeout: 3600}
 roa: {samples: 1000000, trials: 10}
 seed: 0

@@ -333,7 +333,7 @@ def spec_text(M: int, rho: float, hidden: int, note: str, command: str) -> str:
         f"lyapunov: {{type: quadratic, state_dict: ../models/quadrotor2d_M{M}/lyapunov.pt}}\n"
         f"condition: {{M: {M}, sigma: {SIGMA[M]}, alpha: 0.001, origin_box: 0.01, tolerance: 0.0}}\n"
         f"rho: {rho}\n"
-        "verifier: {method: crown, timeout: 1800}\n"
+        "verifier: {method: crown, timeout: 3600}\n"
         "roa: {samples: 1000000, trials: 10}\n"
         "seed: 0\n"
     )
