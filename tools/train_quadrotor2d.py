@@ -35,6 +35,7 @@ usage: python tools/train_quadrotor2d.py [--M 1] [--steps 8000] [--rho 0.8] [--s
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import sys
@@ -49,7 +50,7 @@ sys.path.insert(0, str(REPO))
 
 from lyapverify import nets  # noqa: E402
 from lyapverify.certificate import closed_loop_step  # noqa: E402
-from lyapverify.synthesis.losses import size_loss  # noqa: E402
+from lyapverify.synthesis.losses import linearised_excess, size_loss  # noqa: E402
 from lyapverify.synthesis.models import linearise  # noqa: E402
 from lyapverify.synthesis.runner import export_models  # noqa: E402
 from lyapverify.systems import system_class  # noqa: E402
@@ -118,8 +119,7 @@ def uncontrolled_rows(system, samples: int = 256) -> list[tuple[int, int, float]
     x = lo + (up - lo) * torch.rand(samples, lo.numel(), generator=g, dtype=torch.float64)
     ul, uu = system.u_lower.reshape(-1).double(), system.u_upper.reshape(-1).double()
     u = ul + (uu - ul) * torch.rand(samples, ul.numel(), generator=g, dtype=torch.float64)
-    y = system.double().step(x, u)
-    system.float()
+    y = copy.deepcopy(system).double().step(x, u)
     rows = []
     for j in range(lo.numel()):
         a = torch.as_tensor(A[j])
@@ -233,15 +233,7 @@ class Trainer:
         A = torch.autograd.functional.jacobian(
             lambda z: closed_loop_step(self.system, self.controller, z), x0, create_graph=True
         ).reshape(6, 6)
-        Q = self.V.Q()
-        G, Ai = -(1 - 0.02) * Q, torch.eye(6)
-        for i in range(self.M):
-            Ai = A @ Ai
-            G = G + self.sigma[i] / self.M * (Ai.T @ Q @ Ai)
-        C = torch.linalg.cholesky(Q)
-        S = torch.linalg.solve_triangular(C, G, upper=False)
-        S = torch.linalg.solve_triangular(C, S.T, upper=False)
-        return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.T))).sum()
+        return linearised_excess(A[None], self.V.Q(), self.sigma, 0.02)[0]
 
     def evaluate(self, n: int = 400_000) -> tuple[float, float]:
         """``(sampled clean level, |X| x fraction with V < min(level, 1))`` at alpha 0.001

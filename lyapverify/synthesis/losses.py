@@ -60,6 +60,25 @@ def condition_terms(
     return F, H, lyapunov(x).reshape(-1)
 
 
+def linearised_excess(
+    A: torch.Tensor, P: torch.Tensor, sigma: Sequence[float], alpha: float
+) -> torch.Tensor:
+    """eq:verifier_condition linearised for ``V = x^T P x`` and closed-loop Jacobians
+    ``A: [K, n, n]``: ``sum relu(eig(C^-1 G C^-T))`` per Jacobian, ``[K]``, with
+    ``G = (1/M) sum_i sigma_i (A^i)^T P A^i - (1 - alpha) P`` and ``P = C C^T`` (zero iff
+    the linearisation decreases V at relative rate alpha)."""
+    M = len(sigma)
+    G = -(1.0 - alpha) * P.expand_as(A)
+    Ai = torch.eye(A.shape[1], dtype=A.dtype, device=A.device).expand_as(A)
+    for i in range(M):
+        Ai = A @ Ai
+        G = G + (float(sigma[i]) / M) * (Ai.transpose(1, 2) @ P @ Ai)
+    C = torch.linalg.cholesky(P).expand_as(A)
+    S = torch.linalg.solve_triangular(C, G, upper=False)
+    S = torch.linalg.solve_triangular(C, S.transpose(1, 2), upper=False)  # C^-1 G C^-T
+    return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.transpose(1, 2)))).sum(1)
+
+
 def region_loss(V_candidates: torch.Tensor, rho: float | torch.Tensor) -> torch.Tensor:
     """§6 ``L_region = sum_j relu(V(x_j) / rho - 1)``: ``V_candidates: [N]`` -> scalar."""
     return torch.relu(V_candidates.reshape(-1) / rho - 1.0).sum()

@@ -230,15 +230,7 @@ class Synthesizer:
         ]
         A = torch.stack(rows, dim=1)  # [K, n, n]: A[k, j, :] = d y_j / d x at x_k
         P = self.lyapunov.Q()
-        G = -(1.0 - self.alpha_train) * P.expand_as(A)
-        Ai = torch.eye(A.shape[1], dtype=A.dtype, device=A.device).expand_as(A)
-        for i in range(self.M):
-            Ai = A @ Ai
-            G = G + (float(self.sigma[i]) / self.M) * (Ai.transpose(1, 2) @ P @ Ai)
-        C = torch.linalg.cholesky(P).expand_as(A)
-        S = torch.linalg.solve_triangular(C, G, upper=False)
-        S = torch.linalg.solve_triangular(C, S.transpose(1, 2), upper=False)  # C^-1 G C^-T
-        return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.transpose(1, 2)))).sum(1).mean()
+        return losses.linearised_excess(A, P, self.sigma[: self.M], self.alpha_train).mean()
 
     def _sample_boxes(self, k: int) -> torch.Tensor:
         N = len(self.partition)
