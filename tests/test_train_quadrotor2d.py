@@ -132,3 +132,13 @@ def test_face_level_is_the_exit_qp_minimum(seed):
     want = float(prob.value)
     got = float(tool.face_level(Q, j, v, k, h))
     assert np.isclose(got, want, rtol=1e-4, atol=1e-7), (got, want)
+
+
+def test_unknown_clip_state_is_one_line_exit_2(tmp_path, capsys):
+    tool = _tool()
+    with pytest.raises(SystemExit) as e:
+        tool.main(["--clip", "theta_dott", "--models", str(tmp_path / "m")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "--clip: unknown state 'theta_dott'" in err[-1]
+    assert not (tmp_path / "m").exists()

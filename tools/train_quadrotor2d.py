@@ -365,7 +365,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = parser().parse_args(argv)
+    ap = parser()
+    a = ap.parse_args(argv)
+    names = system_class("quadrotor2d").state_names
+    bad = [c for c in a.clip if c not in names]
+    if bad:  # one line, exit 2, before any work
+        ap.error(f"--clip: unknown state {bad[0]!r}; expected one of {', '.join(names)}")
     torch.set_num_threads(a.threads)
     trainer = Trainer(a)
     best = trainer.train()
