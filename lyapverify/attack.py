@@ -115,6 +115,22 @@ def sample_region(
     return x
 
 
+def onto_faces(
+    x: torch.Tensor, lo: torch.Tensor, up: torch.Tensor, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``x: [B, n]`` with one random coordinate of each row set to its bound (lower or upper,
+    at random), and the ``[B, n]`` mask of those coordinates. Starts on the faces of X, held
+    there by PGD: the states whose next state leaves X can form thin slivers along a face
+    (a position at its bound with a small outward velocity) that starts inside X do not
+    reach, since ascent on the level side pulls every coordinate inwards."""
+    B, n = x.shape
+    j = torch.randint(0, n, (B, 1), generator=g, device=x.device)
+    side = torch.rand(B, 1, generator=g, device=x.device, dtype=x.dtype) < 0.5
+    bound = torch.where(side, up.reshape(1, -1).expand(B, n), lo.reshape(1, -1).expand(B, n))
+    mask = torch.zeros(B, n, dtype=torch.bool, device=x.device).scatter(1, j, True)
+    return x.scatter(1, j, bound.gather(1, j)), mask
+
+
 def _pgd(
     cond: nn.Module,
     x: torch.Tensor,
@@ -126,8 +142,10 @@ def _pgd(
     method: str,
     hole: float,
     center: torch.Tensor,
+    frozen: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Ascend ``violation`` from ``x: [B, n]``, clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``).
+    """Ascend ``violation`` from ``x: [B, n]``, clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``);
+    coordinates where ``frozen: [B, n]`` (bool) is set keep their start value.
 
     Returns the best point of each start, its violation and outputs. Step sizes decay
     geometrically from ``step0`` to ``step0 / 100``.
@@ -146,6 +164,8 @@ def _pgd(
             v = violation(y, tol)
             (grad,) = torch.autograd.grad(v.sum(), xg)
         grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+        if frozen is not None:
+            grad = grad.masked_fill(frozen, 0.0)
         with torch.no_grad():
             better = v > best_v
             best_v = torch.where(better, v.detach(), best_v)
@@ -194,6 +214,7 @@ def find_counterexamples(
     method: str = "sign",
     rho: float | None = None,
     max_return: int | None = None,
+    face_starts: float = 0.125,
 ) -> Counterexamples:
     """States violating eq:verifier_condition, found by PGD, worst first.
 
@@ -203,7 +224,8 @@ def find_counterexamples(
     condition); ``rho`` overrides the problem's / condition's level. Starts are uniform in
     the box minus the open origin box; ``restarts`` rounds of ``n_starts`` each;
     ``method`` is ``"sign"`` (sign gradient) or ``"adam"``; ``step_size="auto"`` is 1/8
-    of each box width, decaying to 1/800. The result holds only points with violation > 0
+    of each box width, decaying to 1/800; a ``face_starts`` share of the starts lies on the
+    faces of the box (:func:`onto_faces`). The result holds only points with violation > 0
     in the condition's dtype; confirm them with :func:`recheck_by_simulation`.
     """
     if method not in ("sign", "adam"):
@@ -224,7 +246,11 @@ def find_counterexamples(
     best = -math.inf
     for _ in range(int(restarts)):
         x0 = sample_region(int(n_starts), lo, up, hole, center, g)
-        bx, bv, by = _pgd(cond, x0, lo, up, int(steps), step0, tol, method, hole, center)
+        k = int(round(float(face_starts) * x0.shape[0]))
+        frozen = torch.zeros_like(x0, dtype=torch.bool)
+        if k > 0:  # off the hole already: the hole lies inside X, a face point is outside it
+            x0[:k], frozen[:k] = onto_faces(x0[:k], lo, up, g)
+        bx, bv, by = _pgd(cond, x0, lo, up, int(steps), step0, tol, method, hole, center, frozen)
         best = max(best, float(bv.max()))
         keep = bv > 0
         xs.append(bx[keep])

@@ -117,7 +117,9 @@ class BaBConfig:
     fp64_margin: float = 1e-12  # relative margin a float64 leaf needs
     fp64_batch: int = 256  # run the float64 queue once this many boxes wait in it
     max_frontier: int = 2_000_000  # open boxes kept at most (beyond: stop, unknown)
-    checkpoint_interval: float = 30.0  # seconds between checkpoints (0: every iteration)
+    # seconds between checkpoints (0: every iteration); at least 20x the last write, so
+    # that writing a large tree costs at most ~5% of the search
+    checkpoint_interval: float = 30.0
     seed: int = 0
     on_counterexample: str = "stop"  # stop | continue (map proven / falsified / undecided)
     min_width: float = 0.0  # set aside open boxes no wider than this fraction of X (0: never)
@@ -808,6 +810,7 @@ class BranchAndBound:
         offset = g.rho_graph - float(rho)
         state.reactivate(float(rho), g.rho_graph, self.tol, cfg)
         t_last_ckpt = time.perf_counter()
+        wait_ckpt = float(cfg.checkpoint_interval)
         region = state.region_volume
         bar = tqdm(
             total=100.0,
@@ -853,9 +856,11 @@ class BranchAndBound:
                 if on_iteration is not None:
                     on_iteration(state)
                 now = time.perf_counter()
-                if checkpoint is not None and now - t_last_ckpt >= cfg.checkpoint_interval:
+                if checkpoint is not None and now - t_last_ckpt >= wait_ckpt:
                     checkpoint(state)
                     t_last_ckpt = time.perf_counter()
+                    if cfg.checkpoint_interval > 0:
+                        wait_ckpt = max(cfg.checkpoint_interval, 20.0 * (t_last_ckpt - now))
         except KeyboardInterrupt:
             if checkpoint is not None:
                 checkpoint(state)

@@ -261,3 +261,50 @@ def test_pgd_and_recheck_on_cuda(grid_rho):
         p.condition_module(), p.lower[None].repeat(2, 1), p.upper[None].repeat(2, 1), seed=0
     )
     assert v.device.type == "cuda"
+
+
+def _face_sliver_problem():
+    """Three double integrators (p+ = p + dt v, v+ = v + dt u) under LQR, V = x^T P x: the
+    decrease holds everywhere, and the first violation is a sliver on a position face
+    (p_j = 1 with a small outward v_j; the half-space level h^2 / a^T P^-1 a lies outside
+    X). Returns the problem without rho and the exact sliver level (a QP)."""
+    import cvxpy as cp
+
+    dt = 0.05
+    A1, B1 = np.array([[1.0, dt], [0.0, 1.0]]), np.array([[0.0], [dt]])
+    perm = [0, 2, 4, 1, 3, 5]  # (p1, p2, p3, v1, v2, v3)
+    A = sla.block_diag(A1, A1, A1)[np.ix_(perm, perm)]
+    B = sla.block_diag(B1, B1, B1)[perm]
+    P = sla.solve_discrete_are(A, B, np.diag([1, 1, 1, 0.1, 0.1, 0.1]), np.eye(3))
+    K = np.linalg.solve(np.eye(3) + B.T @ P @ B, B.T @ P @ A)
+    lo, up = [-1.0] * 3 + [-10.0] * 3, [1.0] * 3 + [10.0] * 3
+    s = get_system(
+        "linear", {"A": A.tolist(), "B": B.tolist(), "domain_lower": lo, "domain_upper": up}
+    )
+    ctrl = nets.LinearController(K, s.u_eq, s.x_eq, s.u_lower, s.u_upper)
+    V = nets.QuadraticLyapunov.from_matrix(P, s.x_eq)
+    x = cp.Variable(6)
+    face = cp.Problem(
+        cp.Minimize(cp.quad_form(x, P)), [x[0] == 1.0, x[3] >= 0, x >= lo, x <= up]
+    ).solve()
+    a = np.array([1.0, 0, 0, dt, 0, 0])
+    assert 1.0 / (a @ np.linalg.solve(P, a)) < 0.9 * face  # the sliver case, not a half-space
+    p = VerificationProblem(
+        s, ctrl, V, 1, [1.0], 0.001, s.domain_lower.clone(), s.domain_upper.clone(),
+        origin_box=0.01, tolerance=0.0,
+    )
+    return p, float(face)
+
+
+def test_face_starts_find_the_exit_sliver_on_a_face():
+    """Just above the sliver level, the starts held on X's faces find confirmed position
+    exits (uniform starts alone found none here: the exit rows have no pull inside X);
+    just below it, nothing is found."""
+    p, face = _face_sliver_problem()
+    above = p.with_rho(1.02 * face)
+    ce = find_counterexamples(above, seed=0)
+    assert len(ce) > 0
+    first = recheck_by_simulation(above, ce.x[:64]).first()
+    assert first is not None and "leaves the domain" in first["reason"]
+    assert face <= first["V"] < 1.02 * face
+    assert len(find_counterexamples(p.with_rho(0.98 * face), seed=0)) == 0

@@ -273,6 +273,30 @@ def test_timeout_is_unknown_with_undecided_volume(lqr_graph):
     assert math.isclose(st2.proven_volume(), st2.region_volume, rel_tol=1e-9)
 
 
+def test_slow_checkpoints_are_spaced_by_twenty_times_their_cost(lqr_graph):
+    """A checkpoint that takes 20 ms is written at most every 0.4 s (interval 1 ms asked),
+    and still at least once; interval 0 keeps writing after every iteration."""
+    import time
+
+    def run(interval):
+        times = []
+
+        def slow(st):
+            time.sleep(0.02)
+            times.append(time.perf_counter())
+
+        bab = BranchAndBound(lqr_graph, fast_config(checkpoint_interval=interval, batch_size=16))
+        res, st = bab.run(12.0, progress=False, checkpoint=slow)
+        return times, st.stats["iterations"]
+
+    times, iters = run(1e-3)
+    assert len(times) >= 1 and iters > 2 * len(times)
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert all(g >= 0.4 for g in gaps)
+    times0, iters0 = run(0.0)
+    assert len(times0) >= iters0
+
+
 def test_one_tree_serves_several_levels(lqr_graph):
     bab = BranchAndBound(lqr_graph, fast_config())
     r1, st = bab.run(6.0, progress=False)

@@ -142,3 +142,51 @@ def test_unknown_clip_state_is_one_line_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert "--clip: unknown state 'theta_dott'" in err[-1]
     assert not (tmp_path / "m").exists()
+
+
+def _trainer(*args):
+    tool = _tool()
+    return tool, tool.Trainer(tool.parser().parse_args(list(args)))
+
+
+def test_attacked_level_finds_the_verifier_attack_violations_below_a_level():
+    """The LQR start pair fails the condition below level 10 (its proven level is 1): the
+    verifier's attack at 10 lowers the level to a V where a violation is float64-confirmed;
+    a level below the pair's clean level (0.5) stays where it is (the check can fail)."""
+    tool, tr = _trainer("--level", "exact")
+    with torch.no_grad():
+        tr.V.R.mul_(0.3)  # V / 11: the proven level 1 becomes ~0.09, violations below 10
+    got = tr.attacked_level(10.0)
+    assert got < 10.0
+    cond = tool.UnrolledCondition(
+        tr.system, tr.controller, tr.V, 1, [1.0], 0.001, tr.lo, tr.up, rho=got * 1.001
+    )
+    ce = find_counterexamples(cond, origin_box=0.01, seed=0)
+    assert len(ce) > 0
+    with torch.no_grad():
+        V0, F, e = tr.terms(ce.x, 0.001)
+    assert bool(((F > 0) | (e > 0)).any())
+    assert tr.attacked_level(0.05) == 0.05
+
+
+def test_exact_level_is_capped_by_the_face_levels():
+    tool, tr = _trainer("--level", "exact")
+    clean, vol = tr.evaluate(20_000)
+    assert clean <= float(tr.face_levels().detach().min()) + 1e-6
+    assert 0.0 < vol < tool.VOLUME_X
+
+
+def test_spread_pgd_levels_find_violations_below_the_top_level():
+    """With per-start levels in [0.3, 1 + delta] PGD returns violators well below the top
+    level, where a search at the top level alone settles near it (shrunk LQR pair)."""
+    found = {}
+    for mode in ("top", "spread"):
+        _, tr = _trainer("--pgd-levels", mode)
+        with torch.no_grad():
+            tr.V.R.mul_(0.3)
+        x = tr.pgd(2048, 20)
+        with torch.no_grad():
+            V0, F, e = tr.terms(x, 0.001)
+        bad = (F > 0) | (e > 0)
+        found[mode] = int((bad & (V0 < 0.6)).sum())
+    assert found["spread"] > found["top"]

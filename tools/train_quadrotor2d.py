@@ -15,16 +15,22 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   M-step decrease at training alpha and ``e`` the largest exit of ``x_{k+1..k+M}`` from X in
   units of X's half widths (signed: negative inside). Training at level ``1 + delta`` and
   ``exit_margin`` inside X leave the verifier room at level ``--rho`` <= 1.
-- **PGD**: every 10 steps, sign-gradient ascent from uniform starts on ``min(1 + delta - V,
-  max(F / V, 10 e))`` (the signed exit gives a gradient towards the faces of X); violators
-  join the buffer.
+- **PGD**: every 10 steps, sign-gradient ascent from uniform starts on ``min(L - V,
+  max(F / V, 10 e))``, with a level L per start uniform in ``[0.3, 1 + delta]`` (a search
+  at one level settles on violators with V just below it); the signed exit gives a
+  gradient towards the faces of X. Violators join the buffer.
+- **faces**: ``relu(1 + face_delta - face level)`` for the rows that no control reaches
+  (``x+_j = x_j + dt v_j``: x, z, theta), whose exact exit level :func:`face_level` gives in
+  closed form; their violators are slivers along X's faces that PGD misses.
 - **volume**: :func:`lyapverify.synthesis.losses.size_loss` with target ``--target`` at level
   1, weighted by ``lambda``; every 100 steps ``lambda`` grows x1.3 while the sampled condition
   holds up to level 1 and halves when it does not.
 - **local**: the linearisation at x* keeps a contraction rate 0.02
   (``relu(eig(C^-1 G C^-T))``, the ``train.local`` linear loss).
-- **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give the sampled
-  clean level; the pair with the largest volume below min(clean level, 1) is kept.
+- **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give a sampled
+  clean level, capped by the face levels and lowered by the verifier's own attack
+  (:meth:`Trainer.attacked_level`); the pair with the largest volume below min(clean level,
+  1) is kept, and ``lambda`` follows that level.
 
 Seeded and single-threaded by default, so a run repeats exactly on the same machine.
 
@@ -49,11 +55,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from lyapverify import nets  # noqa: E402
+from lyapverify.attack import find_counterexamples  # noqa: E402
 from lyapverify.certificate import closed_loop_step  # noqa: E402
 from lyapverify.synthesis.losses import linearised_excess, size_loss  # noqa: E402
 from lyapverify.synthesis.models import linearise  # noqa: E402
 from lyapverify.synthesis.runner import export_models  # noqa: E402
 from lyapverify.systems import system_class  # noqa: E402
+from lyapverify.unroll import UnrolledCondition  # noqa: E402
 
 SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Remark 6.3)
 VOLUME_X = 1.5 * 1.5 * math.pi * 8 * 8 * 6  # |X| of the quadrotor, ~2714.3
@@ -204,14 +212,20 @@ class Trainer:
         return torch.relu(torch.minimum(1.0 + self.a.delta - V0, viol))
 
     def pgd(self, k: int, steps: int) -> torch.Tensor:
-        """``[k, 6]`` states after sign-gradient ascent on the signed violation."""
+        """``[k, 6]`` states after sign-gradient ascent on the signed violation below a level
+        per start: ``1 + delta`` for all (``--pgd-levels top``), or uniform in ``[0.3, 1 +
+        delta]`` (``spread``), so that violations well below the top level are sought too
+        (a search at the top level alone settles on violators with V near it)."""
         x = self.uniform(k)
+        top = 1.0 + self.a.delta
+        if self.a.pgd_levels == "spread":
+            level = 0.3 + (top - 0.3) * torch.rand(k, generator=self.g)
+        else:
+            level = torch.full((k,), top)
         for j in range(steps):
             x.requires_grad_(True)
             V0, F, e = self.terms(x, 0.001)
-            obj = torch.minimum(
-                1.0 + self.a.delta - V0, torch.maximum(F / V0.clamp_min(1e-4), 10 * e)
-            )
+            obj = torch.minimum(level - V0, torch.maximum(F / V0.clamp_min(1e-4), 10 * e))
             (gr,) = torch.autograd.grad(obj.sum(), x)
             step = 0.05 * (1 - j / steps) + 0.002
             x = torch.minimum(
@@ -236,8 +250,9 @@ class Trainer:
         return linearised_excess(A[None], self.V.Q(), self.sigma, 0.02)[0]
 
     def evaluate(self, n: int = 400_000) -> tuple[float, float]:
-        """``(sampled clean level, |X| x fraction with V < min(level, 1))`` at alpha 0.001
-        (sampled: the face slivers of :meth:`face_levels` are reported apart)."""
+        """``(clean level, |X| x fraction with V < min(level, 1))`` at alpha 0.001. The level
+        is sampled (uniform states and PGD); with ``--level exact`` it is also capped by the
+        exact face levels of :meth:`face_levels`, whose slivers sampling misses."""
         xu = self.uniform(n)
         xs = torch.cat([xu, self.pgd(16384, 60)])
         with torch.no_grad():
@@ -245,8 +260,38 @@ class Trainer:
             far = (xs.abs() / self.hw).amax(1) > 0.01  # outside the origin box
             bad = ((F > 0) | (e > 0)) & far
             clean = float(V0[bad].min()) if bool(bad.any()) else math.inf
+            if self.a.level == "exact":  # the face slivers' exact level bounds it too
+                clean = min(clean, float(self.face_levels().min()))
+        if self.a.level == "exact":
+            clean = self.attacked_level(min(clean, 1.0 + self.a.delta))
+        with torch.no_grad():
             vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
         return clean, vol
+
+    def attacked_level(self, level: float, rounds: int = 2) -> float:
+        """``level`` lowered to the smallest V of the verifier's own attack
+        (:func:`lyapverify.attack.find_counterexamples`, 4096 starts x 50 steps, a share
+        ``--attack-face-starts`` of them on X's faces, as the verifier runs it before its
+        search) at that level, ``rounds`` times."""
+        cond = UnrolledCondition(
+            self.system, self.controller, self.V, self.M, self.sigma, 0.001, self.lo, self.up
+        )
+        for r in range(rounds):
+            if not math.isfinite(level):
+                break
+            ce = find_counterexamples(
+                cond,
+                rho=level,
+                origin_box=0.01,
+                seed=r,
+                n_starts=4096,
+                face_starts=self.a.attack_face_starts,
+            )
+            if len(ce) == 0:
+                break
+            with torch.no_grad():
+                level = min(level, float(self.V(ce.x)[:, 0].min()))
+        return level
 
     def train(self) -> dict:
         a, lam = self.a, self.a.volume_weight
@@ -265,7 +310,7 @@ class Trainer:
                 xb = torch.cat([xb, self.buffer[pick]])
             l_stab = a.stability_weight * self.stability(xb).mean()
             l_vol = size_loss(self.V(self.uniform(16384))[:, 0], 1.0, a.target)
-            l_face = torch.relu(1.0 + a.delta - self.face_levels()).sum()
+            l_face = torch.relu(1.0 + a.face_delta - self.face_levels()).sum()
             loss = l_stab + lam * l_vol + a.local_weight * self.local() + a.face_weight * l_face
             self.opt.zero_grad()
             loss.backward()
@@ -353,9 +398,31 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--volume-weight", type=float, default=0.01, help="initial lambda")
     ap.add_argument("--stability-weight", type=float, default=10.0)
     ap.add_argument("--local-weight", type=float, default=100.0)
-    ap.add_argument("--face-weight", type=float, default=0.0, help="exact face exits (x, z, theta)")
+    ap.add_argument("--face-weight", type=float, default=10.0, help="exact face exits (x, z, theta)")
     ap.add_argument("--delta", type=float, default=0.2, help="training level 1 + delta")
+    ap.add_argument(
+        "--face-delta", type=float, default=0.05, help="face levels held at 1 + this"
+    )
+    ap.add_argument(
+        "--level",
+        choices=("sampled", "exact"),
+        default="exact",
+        help="clean level for selection and lambda: sampled, or also capped by the face levels "
+        "and the verifier's attack",
+    )
     ap.add_argument("--exit-margin", type=float, default=0.01, help="half widths of X")
+    ap.add_argument(
+        "--pgd-levels",
+        choices=("top", "spread"),
+        default="spread",
+        help="PGD level per start: 1 + delta, or uniform in [0.3, 1 + delta]",
+    )
+    ap.add_argument(
+        "--attack-face-starts",
+        type=float,
+        default=0.125,
+        help="share of the selection attack's starts on X's faces (as the verifier's)",
+    )
     ap.add_argument("--alpha-train", type=float, default=0.01)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--models", type=Path, default=None, help="default models/quadrotor2d_M<M>")
