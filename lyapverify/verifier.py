@@ -156,9 +156,12 @@ def _verify_spec(spec: Any, **kw: Any) -> VerifyResult:
 # checkpoints
 # --------------------------------------------------------------------------------------
 def spec_hash(spec: Any) -> str:
-    """SHA-256 of the validated spec without settings that do not change the proof."""
+    """SHA-256 of the validated spec without settings that do not change the proof, and
+    without the level ``rho``: one search tree serves every level (``BaBState.reactivate``),
+    so ``--resume`` may go on at another rho (lower: what is proven stays proven)."""
     data = spec.model_dump(mode="json")
     data.pop("roa", None)
+    data.pop("rho", None)
     ver = dict(data.get("verifier") or {})
     for k in ("timeout", "checkpoint_interval", "threads", "sample_check"):
         ver.pop(k, None)
@@ -187,9 +190,9 @@ def _write_atomic(obj: dict[str, Any], path: Path) -> None:
             os.unlink(tmp)
 
 
-def _load_checkpoint(path: Path, graph_sha: str) -> dict[str, Any] | None:
+def _load_checkpoint(path: Path) -> dict[str, Any] | None:
     """The checkpoint at ``path`` (None if there is none); one-line UserError if it belongs to
-    another spec or graph."""
+    another spec or cannot be read (its graph is checked by :func:`_check_graph`)."""
     if not path.is_file():
         stem = path.name.rsplit(".", 2)[0]
         others = sorted(p for p in path.parent.glob(f"{stem}.*.ckpt") if p != path)
@@ -207,12 +210,15 @@ def _load_checkpoint(path: Path, graph_sha: str) -> dict[str, Any] | None:
         raise UserError(
             f"--resume: checkpoint {path} has an unknown format; rerun without --resume"
         )
+    return ck
+
+
+def _check_graph(ck: dict[str, Any], path: Path, graph_sha: str) -> None:
     if ck.get("graph_sha256") != graph_sha:
         raise UserError(
             f"--resume: checkpoint {path} was written for a different exported graph "
             "(the models changed); rerun without --resume"
         )
-    return ck
 
 
 # --------------------------------------------------------------------------------------
@@ -247,21 +253,30 @@ def _verify_problem(
     art = Path(artifact_dir) if artifact_dir is not None else None
     notes = list(problem.notes)
 
-    # -- the graph that is proven ---------------------------------------------------------
+    # -- the graph that is proven (at the checkpoint's level when resuming) --------------
+    ckpt_path = Path(checkpoint) if checkpoint is not None else None
+    ck = _load_checkpoint(ckpt_path) if (resume and ckpt_path) else None
     t0 = time.perf_counter()
     rho_graph = float(rho) if rho is not None else 0.0
+    if ck is not None:  # the tree's bounds are offsets from the level it was exported at
+        rho_graph = float(ck["rho_graph"])
     onnx_path = art / "condition.onnx" if art is not None else None
     graph = ConditionGraph(
         problem, rho_graph, device=dev, path=onnx_path, seed=seed, domain=exact_domain
     )
     timing["export_s"] = time.perf_counter() - t0
+    if ck is not None:
+        _check_graph(ck, ckpt_path, graph.sha256)
+        if rho is None or rho_graph != float(rho):
+            notes.append(
+                f"resumed tree: the exported graph's level row is V - {rho_graph:.6g} (the "
+                "level it was exported at); the search ran at the spec's rho"
+            )
     cfg = BaBConfig.from_spec(vspec, seed=seed)
     bab = BranchAndBound(graph, cfg)
     pdev = problem.to(device=dev) if dev.type != "cpu" else problem
 
     # -- resume ------------------------------------------------------------------------
-    ckpt_path = Path(checkpoint) if checkpoint is not None else None
-    ck = _load_checkpoint(ckpt_path, graph.sha256) if (resume and ckpt_path) else None
     resumed = None
     state: BaBState | None = None
     search: dict[str, Any] = {}

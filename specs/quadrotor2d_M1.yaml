@@ -1,5 +1,5 @@
 # 2D quadrotor, trained pair (M = 1): controller one hidden layer of 8 (LeakyReLU), V = x^T P x.
-# Written by `python tools/train_quadrotor2d.py --rho 0.7` (seed 0, 8000 steps, 383 s);
+# Written by `python tools/train_quadrotor2d.py --rho 0.7 --level sampled --face-weight 0 --pgd-levels top` (seed 0, 8000 steps, 383 s);
 # proven with the exact-V bounds (docs/synthesis.md, 2D quadrotor).
 task: verify
 system: {name: quadrotor2d}

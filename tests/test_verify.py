@@ -240,16 +240,46 @@ def test_resume_refuses_another_spec_or_graph(tmp_path, monkeypatch, capsys):
     assert main(["run", str(spec), "--json", str(out), "--no-progress", "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "different exported graph" in err
-    # another spec written to the same JSON path
+    # another spec written to the same JSON path (another rho alone is the same spec)
     write_spec(
         tmp_path / "a.yaml",
-        rho=11.0,
+        rho=12.0,
+        M=2,
         controller=f"{{onnx: {onnx_path}}}",
         extra_verifier=RESUME_VERIFIER,
     )
     assert main(["run", str(spec), "--json", str(out), "--no-progress", "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "different spec" in err
+
+
+def test_resume_at_another_rho_keeps_the_tree(tmp_path, monkeypatch):
+    """Interrupted at rho = 12, resumed at rho = 6: nothing proven is lost and the run is
+    verified at 6; resumed above the falsified level it is falsified, not verified."""
+    spec = write_spec(tmp_path / "lqr.yaml", rho=12.0, extra_verifier=RESUME_VERIFIER)
+    hi = verify(write_spec(tmp_path / "auto.yaml", rho="auto")).rho_search["falsified"]
+    out = tmp_path / "r.json"
+    for rho, want in ((6.0, 0), (1.05 * hi, 1)):
+        with monkeypatch.context() as m:
+            _interrupt_after(m, 6)
+            write_spec(tmp_path / "lqr.yaml", rho=12.0, extra_verifier=RESUME_VERIFIER)
+            assert main(["run", str(spec), "--json", str(out), "--no-progress"]) == 130
+        ck = torch.load(_ckpt(out), weights_only=True)
+        from lyapverify.bab import BaBState
+
+        proven0 = BaBState.from_state_dict(ck["bab_state"], "cpu").proven_volume()
+        write_spec(tmp_path / "lqr.yaml", rho=rho, extra_verifier=RESUME_VERIFIER)
+        assert main(["run", str(spec), "--json", str(out), "--no-progress", "--resume"]) == want
+        r = json.loads(out.read_text())
+        assert r["rho"] == pytest.approx(rho)
+        if want == 0:
+            assert r["status"] == "verified"
+            assert r["resumed"]["proven_volume"] == pytest.approx(proven0, rel=1e-12)
+            assert any("exported at" in n for n in r["notes"])
+        else:
+            assert r["status"] == "falsified"
+            x = r["counterexample"]["x"]
+            assert simulate_violation(problem_of(spec), x, rho) > 0
 
 
 @pytest.mark.slow
