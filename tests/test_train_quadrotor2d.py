@@ -17,6 +17,8 @@ from lyapverify.spec import load_spec
 from lyapverify.systems import system_class
 
 TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
+# trained pairs whose proof did not finish yet (docs/synthesis.md): the same sampled checks
+TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
 
 
 def _tool():
@@ -77,7 +79,7 @@ def test_tool_writes_a_loadable_verify_spec(tmp_path):
     assert hasattr(p.lyapunov, "Q")  # quadratic: the exact-V bounds apply
 
 
-@pytest.mark.parametrize("spec_file", TRAINED, ids=lambda f: f.stem)
+@pytest.mark.parametrize("spec_file", TRAINED, ids=lambda f: f.parent.name + "/" + f.stem)
 def test_trained_quadrotor_spec_has_no_counterexample_in_its_sublevel_set(spec_file):
     if not spec_file.is_file():
         pytest.skip("spec not shipped")
@@ -87,7 +89,8 @@ def test_trained_quadrotor_spec_has_no_counterexample_in_its_sublevel_set(spec_f
     assert len(x) > 10_000
     assert not bool(recheck_by_simulation(p, x).confirmed.any())
     # above the sampled clean level of training, PGD falsifies (the check can fail)
-    meta = json.loads((spec_file.parents[1] / "models" / spec_file.stem / "train.json").read_text())
+    models = REPO / "models" / spec_file.relative_to(REPO / "specs").parent / spec_file.stem
+    meta = json.loads((models / "train.json").read_text())
     high = max(1.25 * meta["clean_level"], 1.1 * p.rho)
     assert len(find_counterexamples(p.with_rho(high), seed=0)) > 0
 
