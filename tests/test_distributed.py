@@ -246,7 +246,9 @@ def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
         if seen.count("verify-boxes") == 2:
             raise KeyboardInterrupt
 
-    opts = BatchOptions(workers=1, out=out, split="always", slice_s=0.05, progress=False)
+    # slices of 2 ms: a slice runs at least one BaB iteration, so the proof takes several
+    # slices however fast the machine is (at 50 ms an idle machine finished it in one)
+    opts = BatchOptions(workers=1, out=out, split="always", slice_s=0.002, progress=False)
     opts.on_dispatch = interrupt
     with pytest.raises(KeyboardInterrupt):
         run_batch([spec], opts)
