@@ -230,6 +230,8 @@ def find_counterexamples(
     """
     if method not in ("sign", "adam"):
         raise ValueError(f"method must be 'sign' or 'adam', got {method!r}")
+    if not 0.0 <= float(face_starts) <= 1.0:
+        raise ValueError(f"face_starts must be a share in [0, 1], got {face_starts!r}")
     t0 = time.perf_counter()
     cond, problem = _as_condition(target, rho)
     if device is not None and torch.device(device) != cond.lower.device:

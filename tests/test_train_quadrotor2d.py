@@ -147,6 +147,21 @@ def test_unknown_clip_state_is_one_line_exit_2(tmp_path, capsys):
     assert not (tmp_path / "m").exists()
 
 
+def test_face_start_share_outside_0_1_is_one_line_exit_2(tmp_path, capsys):
+    tool = _tool()
+    with pytest.raises(SystemExit) as e:
+        tool.main(["--attack-face-starts", "1.5", "--models", str(tmp_path / "m")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "--attack-face-starts: expected a share in [0, 1], got 1.5" in err[-1]
+    assert not (tmp_path / "m").exists()
+    system = system_class("quadrotor2d")({})
+    _, tr = _trainer()
+    cond = tool.UnrolledCondition(system, tr.controller, tr.V, 1, [1.0], 0.001, tr.lo, tr.up)
+    with pytest.raises(ValueError, match="face_starts"):
+        find_counterexamples(cond, face_starts=-0.1)
+
+
 def _trainer(*args):
     tool = _tool()
     return tool, tool.Trainer(tool.parser().parse_args(list(args)))

@@ -252,7 +252,8 @@ class Trainer:
     def evaluate(self, n: int = 400_000) -> tuple[float, float]:
         """``(clean level, |X| x fraction with V < min(level, 1))`` at alpha 0.001. The level
         is sampled (uniform states and PGD); with ``--level exact`` it is also capped by the
-        exact face levels of :meth:`face_levels`, whose slivers sampling misses."""
+        exact face levels of :meth:`face_levels`, whose slivers sampling misses, and lowered
+        by :meth:`attacked_level`."""
         xu = self.uniform(n)
         xs = torch.cat([xu, self.pgd(16384, 60)])
         with torch.no_grad():
@@ -264,8 +265,7 @@ class Trainer:
                 clean = min(clean, float(self.face_levels().min()))
         if self.a.level == "exact":
             clean = self.attacked_level(min(clean, 1.0 + self.a.delta))
-        with torch.no_grad():
-            vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
+        vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
         return clean, vol
 
     def attacked_level(self, level: float, rounds: int = 2) -> float:
@@ -438,6 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [c for c in a.clip if c not in names]
     if bad:  # one line, exit 2, before any work
         ap.error(f"--clip: unknown state {bad[0]!r}; expected one of {', '.join(names)}")
+    if not 0.0 <= a.attack_face_starts <= 1.0:
+        ap.error(f"--attack-face-starts: expected a share in [0, 1], got {a.attack_face_starts}")
     torch.set_num_threads(a.threads)
     trainer = Trainer(a)
     best = trainer.train()
