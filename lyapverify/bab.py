@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -863,6 +864,13 @@ class BranchAndBound:
                         wait_ckpt = max(cfg.checkpoint_interval, 20.0 * (t_last_ckpt - now))
         except KeyboardInterrupt:
             if checkpoint is not None:
+                # a large tree takes a while to write: say so, so that Ctrl-C is not pressed again
+                print(
+                    f"\ninterrupted: writing the checkpoint ({state.open_count()} open boxes, "
+                    f"{state.leaf_count()} proven leaves) ...",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 checkpoint(state)
             raise
         finally:
@@ -944,34 +952,50 @@ class BranchAndBound:
         take their conditional bounds over ``box ∩ {V <= rho}`` (step 5 there): what the
         disjunction needs, valid at every level <= rho; ``stats["conditional_rho"]`` records
         the lowest such rho so that :meth:`BaBState.reactivate` can drop them for a higher one.
+        They are taken only in boxes whose decrease side they prove outright: in the other
+        boxes they would steer :func:`split_scores` by bounds that ignore the part of the box
+        above the level (on the quadrotor LQR pair at M = 2 that turned a 2.6 M-domain proof
+        into one unknown after 4.9 M domains).
 
         Their float rule is float64's: the stored scale is ``S * fp64_margin / tau(dtype)`` so
-        that :func:`margins` subtracts ``fp64_margin * S``.
+        that :func:`margins` subtracts ``fp64_margin * S``. A bound replaces the row's when it
+        proves more under the two rules (``lb - tau * scale``), not merely when it is larger.
         """
         t0 = time.perf_counter()
         cond = self.config.quadratic == "auto" and math.isfinite(rho)
         q = self.quad.bound(boxes.lo[idx], boxes.up[idx], rho=rho if cond else None)
         state.stats["quadratic_domains"] = state.stats.get("quadratic_domains", 0) + len(idx)
         self._bound_s += time.perf_counter() - t0
-        ratio = float(self.config.fp64_margin) / max(_tau(dtype, self.config), 1e-300)
+        tau = _tau(dtype, self.config)
+        ratio = float(self.config.fp64_margin) / max(tau, 1e-300)
         k = self.graph.level_index
-        for row, new in ((0, q.neg_F_lb), (k, q.V_lb - self.graph.rho_graph)):
+
+        def improve(rows, new: torch.Tensor, S: torch.Tensor, closing: bool = False):
+            """Take ``new`` (scale ``S``, float64's rule) where it proves more than the
+            row's bound held, i.e. where ``new - fp64_margin S > lb - tau scale`` (a larger
+            lb with a much larger rounding scale can prove less). ``closing`` (rows ``[T, k]``):
+            only in boxes whose decrease side it then proves outright."""
             new, _ = _outward(new, new, boxes.lb.dtype)  # a float32 lb rounds down
-            old = boxes.lb[idx, row]
-            take = new > old
-            boxes.lb[idx, row] = torch.where(take, new, old)
-            S = q.scale.to(boxes.scale.dtype) + (abs(self.graph.rho_graph) if row == k else 0.0)
-            boxes.scale[idx, row] = torch.where(take, S * ratio, boxes.scale[idx, row])
+            S = S.to(boxes.scale.dtype) * ratio
+            old, old_S = boxes.lb[idx, rows], boxes.scale[idx, rows]
+            eff_new = new.double() - tau * S.double()
+            eff_old = old.double() - tau * old_S.double()
+            take = eff_new > eff_old
+            if closing:
+                eff = torch.where(take, eff_new, eff_old)
+                take &= ((eff + self.tol) >= 0).all(dim=1, keepdim=True)
+            boxes.lb[idx, rows] = torch.where(take, new, old)
+            boxes.scale[idx, rows] = torch.where(take, S, old_S)
+            return take
+
+        improve(0, q.neg_F_lb, q.scale)
+        improve(k, q.V_lb - self.graph.rho_graph, q.scale + abs(self.graph.rho_graph))
         if q.cond_lb is not None:
-            new, _ = _outward(q.cond_lb, q.cond_lb, boxes.lb.dtype)
-            old = boxes.lb[idx, :k]
-            take = new > old
-            if bool(take.any()):
+            # the conditional rows close boxes but do not steer the split of the others
+            # (their bounds hold only inside the level set; the split score reads lb)
+            if bool(improve(slice(0, k), q.cond_lb, q.cond_scale, closing=True).any()):
                 prev = state.stats.get("conditional_rho")
                 state.stats["conditional_rho"] = rho if prev is None else min(float(prev), rho)
-            boxes.lb[idx, :k] = torch.where(take, new, old)
-            S = q.cond_scale.to(boxes.scale.dtype) * ratio
-            boxes.scale[idx, :k] = torch.where(take, S, boxes.scale[idx, :k])
 
     def _decide(self, boxes: Boxes, dtype: torch.dtype, offset: float):
         tau = _tau(dtype, self.config)

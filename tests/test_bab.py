@@ -207,8 +207,9 @@ def test_lqr_verifies_and_proven_leaves_are_sound(lqr_graph):
 
 
 def test_float64_recheck_path_and_float64_mode(lqr_graph):
-    # a huge float32 margin sends every leaf through the float64 re-bound
-    bab = BranchAndBound(lqr_graph, fast_config(fp32_margin=1.0))
+    # a huge float32 margin sends every leaf through the float64 re-bound (without the
+    # exact-V bounds, which are float64 and under float64's rule already)
+    bab = BranchAndBound(lqr_graph, fast_config(fp32_margin=1.0, quadratic="off"))
     res, _ = bab.run(12.0, progress=False)
     assert res.status == "verified" and res.stats["fp64_domains"] > 0
     bab64 = BranchAndBound(lqr_graph, fast_config(dtype="float64"))
@@ -242,7 +243,7 @@ def test_weakened_controller_is_falsified_inside_the_search():
     assert simulate_violation(p, x, 12.0) > 0
 
 
-def test_timeout_is_unknown_with_undecided_volume(lqr_graph):
+def test_timeout_is_unknown_with_undecided_volume(lqr_graph, capsys):
     import time
 
     bab = BranchAndBound(lqr_graph, fast_config())
@@ -265,6 +266,8 @@ def test_timeout_is_unknown_with_undecided_volume(lqr_graph):
             on_iteration=stop,
             checkpoint=lambda st: saved.append(st.state_dict()),
         )
+    # Ctrl-C says that the checkpoint is being written (it can take minutes for a large tree)
+    assert "interrupted: writing the checkpoint" in capsys.readouterr().err
     restored = BaBState.from_state_dict(saved[-1], "cpu")
     assert abs(_tiles_region(restored)) < 1e-6 * restored.region_volume
     assert restored.proven_volume() >= calls[-1] - 1e-12
@@ -291,7 +294,7 @@ def test_slow_checkpoints_are_spaced_by_twenty_times_their_cost(lqr_graph):
 
     times, iters = run(1e-3)
     assert len(times) >= 1 and iters > 2 * len(times)
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
     assert all(g >= 0.4 for g in gaps)
     times0, iters0 = run(0.0)
     assert len(times0) >= iters0
@@ -394,3 +397,46 @@ def test_continue_mode_without_violations_is_verified(lqr_graph):
     assert res.status == "verified" and res.falsified_volume == 0.0
     assert not res.counterexamples
     assert math.isclose(res.proven_volume, res.region_volume, rel_tol=1e-9)
+
+
+def test_quadratic_pass_takes_a_bound_only_where_it_proves_more(lqr_graph):
+    """White box, with a stub for the exact-V bounds: a larger lb whose rounding scale is
+    huge is not taken (it proves less under the float rule), and the conditional rows are
+    taken only in boxes whose decrease side they prove outright (elsewhere they would steer
+    the split by bounds that hold only inside the level set)."""
+    from lyapverify.bounds.quadratic import QuadraticBounds
+
+    bab = BranchAndBound(lqr_graph, fast_config())
+    K, n = lqr_graph.K, lqr_graph.n
+    B = 3
+    lo, up = -torch.ones(B, n), torch.ones(B, n)
+    lb = torch.full((B, K), -1.0)
+    lb[:, 0] = 0.1  # -F: proven by CROWN under float32's rule (0.1 - 1e-3 * 1 > 0)
+    boxes = Boxes(lo, up, lb.clone(), torch.ones(B, K))
+    f64 = torch.float64
+    stub = QuadraticBounds(
+        neg_F_lb=torch.tensor([0.5, 0.5, 0.5], dtype=f64),
+        V_lb=torch.zeros(B, dtype=f64),
+        scale=torch.tensor([1e13, 1.0, 1.0], dtype=f64),  # box 0: 0.5 - 1e-12 * 1e13 < 0
+        cond_lb=torch.tensor(
+            [[-0.2] * (K - 1), [0.5] * (K - 1), [0.5] + [-0.2] * (K - 2)], dtype=f64
+        ),
+        cond_scale=torch.ones(B, K - 1, dtype=f64),
+    )
+
+    class Stub:
+        def bound(self, lo, up, rho=None):
+            return stub
+
+    bab.quad = Stub()
+    bab._bound_s = 0.0  # (set per step by _step)
+    state = BaBState.initial(lqr_graph, bab.config)
+    bab._quadratic_pass(state, boxes, torch.arange(B), torch.float32, rho=1.0)
+    # row 0: box 0 keeps CROWN's 0.1 (the larger 0.5 carries a 1e13 scale); 1 and 2 take 0.5
+    assert float(boxes.lb[0, 0]) == pytest.approx(0.1)
+    assert float(boxes.lb[1, 0]) == 0.5 and float(boxes.lb[2, 0]) == 0.5
+    # conditional rows: taken in box 1 (they prove every decrease-side row there), not in
+    # boxes 0 and 2, whose margin rows keep the bounds they had
+    assert bool((boxes.lb[1, 1 : K - 1] == 0.5).all())
+    assert bool((boxes.lb[[0, 2], 1 : K - 1] == -1.0).all())
+    assert state.stats.get("conditional_rho") == 1.0

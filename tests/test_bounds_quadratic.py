@@ -235,3 +235,61 @@ def test_conditional_rows_agree_with_plain_exact_v_and_save_domains():
     )
     assert on.status == plain.status == "verified"
     assert on.stats["domains"] <= plain.stats["domains"]
+
+
+def test_conditional_margin_rows_reach_the_constrained_minimum():
+    """For a linear closed loop CROWN's margin rows are exact, so with the best multiplier the
+    conditional bound of a margin row is its minimum over ``box ∩ {V <= rho}`` (solved here by
+    cvxpy): sound (never above it) and within the multiplier search's resolution. The earlier
+    search (the four multiples 0.5 .. 4 of lambda_0) stops short on boxes where V's interval
+    bound is loose. Checked on each box's worst margin row, which is always searched."""
+    cp = pytest.importorskip("cvxpy")
+    from lyapverify.systems.linear import LinearSystem
+
+    n = 3
+    g = torch.Generator().manual_seed(5)
+    A = 2.5 * torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    s = LinearSystem(
+        {"A": A.tolist(), "B": [[0.0]] * n, "domain_lower": [-1.0] * n, "domain_upper": [1.0] * n}
+    )
+    ctrl = nets.LinearController(torch.zeros(1, n), [0.0], torch.zeros(n), [-1.0], [1.0])
+    rot = torch.linalg.qr(torch.randn(n, n, generator=g, dtype=torch.float64))[0]
+    R = torch.diag(torch.tensor([1.0, 4.0, 12.0], dtype=torch.float64)) @ rot
+    V = nets.QuadraticLyapunov(R.float(), torch.zeros(n), eps=0.01)
+    p = VerificationProblem(s, ctrl, V, 1, (1.0,), 0.001, -torch.ones(n), torch.ones(n))
+    q = ConditionGraph(p, rho_graph=0.0).quadratic()
+    rho, B = 2.0, 48
+    # boxes around points on the level set's surface, so that they straddle it
+    d = torch.randn(B, n, generator=g, dtype=torch.float64)
+    d = d / torch.sqrt(((d @ q.Q) * d).sum(1, keepdim=True)) * math.sqrt(rho)
+    w = 0.05 + 0.3 * torch.rand(B, n, generator=g, dtype=torch.float64)
+    lo, up = (d - w).clamp(-1, 1), (d + w).clamp(-1, 1)
+
+    def cond_rows(grid, refine):
+        qq = copy.copy(q)
+        qq.lambda_grid, qq.lambda_refine = grid, refine
+        return qq.bound(lo, up, rho=rho).cond_lb[:, 1:]
+
+    plain = cond_rows((), ())  # no multiplier: the plain linear bound
+    new = cond_rows(q.lambda_grid, q.lambda_refine)
+    old = cond_rows((-1.0, 0.0, 1.0, 2.0), ())
+    assert bool((new >= plain).all()) and bool((old >= plain).all())
+    Acl, Q = A.numpy(), q.Q.cpu().numpy()
+    x = cp.Variable(n)
+    gain_new, gain_old = [], []
+    for b in range(B):
+        k = int(plain[b].argmin())
+        side, j = divmod(k, n)
+        row = Acl[j] @ x + 1.0 if side == 0 else 1.0 - Acl[j] @ x
+        cons = [x >= lo[b].numpy(), x <= up[b].numpy(), cp.quad_form(x, Q) <= rho]
+        exact = cp.Problem(cp.Minimize(row), cons).solve()
+        assert float(new[b, k]) <= exact + 1e-6 and float(old[b, k]) <= exact + 1e-6  # sound
+        room = exact - float(plain[b, k])
+        if exact < 0 and room > 1e-4:  # (the search stops once a row is proven)
+            # share of the possible gain over the plain bound that the search recovers
+            gain_new.append((float(new[b, k]) - float(plain[b, k])) / room)
+            gain_old.append((float(old[b, k]) - float(plain[b, k])) / room)
+    assert len(gain_new) >= 5
+    gain_new, gain_old = torch.tensor(gain_new), torch.tensor(gain_old)
+    assert float(gain_new.min()) > 0.9 and float(gain_new.median()) > 0.99
+    assert float(gain_old.median()) < 0.7

@@ -5,6 +5,9 @@
 
 ``--baseline bounds`` compares against the exact-V bounds without their conditional rows
 (``quadratic: bounds``), i.e. measures what the rows over ``box ∩ {V <= rho}`` add.
+``--baseline search4`` compares against the conditional rows with the earlier multiplier
+search (the four multiples 0.5, 1, 2, 4 of lambda_0 instead of :func:`dual_search`'s grid and
+refinement), i.e. measures what the search adds.
 
 Runs the shipped verify specs whose certificate is quadratic (path tracking M = 1, 2, 3, the
 LQR pendulum M = 3, and the 6-D quadrotor LQR pair M = 1), once with ``quadratic: auto`` and
@@ -44,6 +47,7 @@ def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
         f"lyapunov: {{type: quadratic, state_dict: {model}/lyapunov.pt}}",
         src,
     )
+    text = text.replace("../../models/", "../models/")  # specs/candidates/
     text = text.replace("../models/", f"{(REPO / 'models').resolve()}/")
     text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
     m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
@@ -54,15 +58,30 @@ def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
         text = text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
     else:
         text += f"\nverifier: {{{inner}}}\n"
-    path = out_dir / f"{name}_{mode}.yaml"
+    path = out_dir / f"{name.replace('/', '_')}_{mode}.yaml"
     path.write_text(text)
     return path
 
 
-def run_one(path: Path, timeout: float | None) -> dict:
+def run_one(path: Path, timeout: float | None, search4: bool = False) -> dict:
+    """One in-process verify run; ``search4``: the conditional rows' earlier multiplier
+    search (set on the run's :class:`QuadraticDecrease` through ``ConditionGraph.quadratic``)."""
     from lyapverify import verify
+    from lyapverify.bab import ConditionGraph
 
-    r = verify(path, **({"timeout": timeout} if timeout else {}))
+    build = ConditionGraph.quadratic
+
+    def quadratic(self, method="crown"):
+        q = build(self, method)
+        if q is not None and search4:
+            q.lambda_grid, q.lambda_refine = (-1.0, 0.0, 1.0, 2.0), ()
+        return q
+
+    ConditionGraph.quadratic = quadratic
+    try:
+        r = verify(path, **({"timeout": timeout} if timeout else {}))
+    finally:
+        ConditionGraph.quadratic = build
     return {
         "status": r.status,
         "domains": int(r.bab.get("domains", 0)),
@@ -77,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--specs", default=",".join(SPECS))
     ap.add_argument("--timeout", type=float, default=None, help="seconds per run")
-    ap.add_argument("--baseline", choices=("off", "bounds"), default="off")
+    ap.add_argument("--baseline", choices=("off", "bounds", "search4"), default="off")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     import torch
@@ -88,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.specs.split(","):
             res = {}
             for mode in ("auto", args.baseline):
-                spec = quadratic_spec(name, mode, Path(tmp))
-                runs = [run_one(spec, args.timeout) for _ in range(args.repeat)]
+                search4 = mode == "search4"
+                spec = quadratic_spec(name, "auto" if search4 else mode, Path(tmp))
+                runs = [run_one(spec, args.timeout, search4) for _ in range(args.repeat)]
                 best = dict(runs[0])
                 best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
                 res[mode] = best

@@ -29,8 +29,15 @@ quadratic is kept exact and only the closed-loop states are relaxed:
    ``min_box [l + lambda (V - rho)]`` (a concave quadratic maximisation again, the
    S-procedure) is a lower bound of the row over the box's part inside the level set. A box
    that straddles the level set is proven when every row's conditional bound is >= 0, without
-   splitting it along the level set's surface. ``lambda`` is tried at a few multiples of
-   ``relu(-l_min) / (V_max - rho)``; ``lambda = 0`` is the plain bound.
+   splitting it along the level set's surface. ``lambda = 0`` is the plain bound; the dual
+   ``lambda -> min_box [l + lambda (V - rho)]`` is concave, so the best ``lambda`` is found
+   per row on ``lambda_0 2^t``, ``lambda_0 = relu(-l_min) / (V_max - rho)``: a grid
+   ``t = -9, -6, ..., 15``, refined around its best by ``+- 1.5``, ``+- 0.75`` and
+   ``+- 0.375`` (:func:`dual_search`). Only rows not yet proven are searched, only in boxes
+   that straddle the level set, and a box's other margin rows only once ``-F`` and its worst
+   margin row came out proven (a box is proven only if all its rows are). Every
+   ``lambda >= 0`` gives a sound bound and each row keeps its best, so the search decides
+   tightness, not soundness.
 
 Near the equilibrium the states graph is almost affine, ``Delta`` is ``O(w^2 + w |d|)``, and
 the bound on ``-F`` keeps ``-F``'s own ``|d|^2`` scale: boxes of width comparable to ``|d|``
@@ -120,13 +127,60 @@ def quadratic_box_max(
     return concave_box_max(Hc, gc, cc, lo, up, iters) + lp * (r * r).sum(dim=1)
 
 
+def dual_search(
+    evaluate: Any,
+    lam0: torch.Tensor,
+    start: torch.Tensor,
+    grid: Sequence[float] = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
+    refine: Sequence[float] = (1.5, 0.75, 0.375),
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The best of the multipliers ``lambda = lam0 2^t`` (step 5), per row: ``[T]`` each.
+
+    ``evaluate(lam: [S], sel: [S] long, refining: bool) -> [S]``: a sound lower bound of
+    rows ``sel`` at ``lambda = lam`` (``refining``: a refinement step, which may be computed
+    more tightly). ``start: [T]`` is the bound already held (``lambda = 0``). ``t`` runs over
+    ``grid``, then ``t_best +- h`` for each ``h`` in ``refine``; a row leaves the search once
+    its bound is > 0 (proven). Returns ``(best bound, its lambda)`` (lambda 0 where ``start``
+    stayed best).
+    """
+    best = start.clone()
+    best_t = torch.full_like(lam0, math.nan)
+
+    def attempt(t: torch.Tensor, sel: torch.Tensor, refining: bool = False) -> None:
+        if len(sel) == 0:
+            return
+        val = evaluate(lam0[sel] * torch.exp2(t), sel, refining)
+        val = torch.nan_to_num(val, nan=-math.inf)
+        take = val > best[sel]
+        best[sel[take]] = val[take]
+        best_t[sel[take]] = t[take]
+
+    def active() -> torch.Tensor:
+        return (best <= 0).nonzero().reshape(-1)
+
+    for t in grid:
+        sel = active()
+        attempt(torch.full((len(sel),), float(t), dtype=lam0.dtype, device=lam0.device), sel)
+    for h in refine:
+        sel = active()
+        sel = sel[~torch.isnan(best_t[sel])]
+        centre = best_t[sel].clone()
+        attempt(centre - h, sel, True)
+        attempt(centre + h, sel, True)
+    lam = torch.where(torch.isnan(best_t), torch.zeros_like(lam0), lam0 * torch.exp2(best_t))
+    return best, lam
+
+
 class QuadraticDecrease:
     """Bounds on ``-F`` and ``V`` over boxes for ``V(x) = (x - x*)^T Q (x - x*)``.
 
     ``states``: a :class:`~lyapverify.bounds.BoundedGraph` (float64) of
     ``x: [B, n] -> [x_{k+1}, ..., x_{k+M}]: [B, M n]`` (step-major); ``Q: [n, n]``
     symmetric positive definite; ``x_eq: [n]``; ``sigma`` (M weights) and ``alpha`` as in
-    eq:generalized_loss. ``iters``: FISTA steps of the box maximisations.
+    eq:generalized_loss. ``iters``: FISTA steps of the box maximisations;
+    ``search_iters``: FISTA steps for each multiplier of the grid (the refinement uses ``iters``);
+    ``lambda_grid``, ``lambda_refine``: the conditional rows' multiplier search
+    (:func:`dual_search`; ``(-1, 0, 1, 2), ()`` is the earlier search: the multiples 0.5, 1, 2, 4).
     """
 
     def __init__(
@@ -141,7 +195,9 @@ class QuadraticDecrease:
         iters: int = 50,
         lower: torch.Tensor | None = None,
         upper: torch.Tensor | None = None,
-        lambdas: Sequence[float] = (0.5, 1.0, 2.0, 4.0),
+        search_iters: int = 20,
+        lambda_grid: Sequence[float] = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
+        lambda_refine: Sequence[float] = (1.5, 0.75, 0.375),
     ):
         self.states = states
         self.M = len(sigma)
@@ -156,6 +212,7 @@ class QuadraticDecrease:
         self.alpha = float(alpha)
         self.method = method
         self.iters = int(iters)
+        self.search_iters = int(search_iters)
         # X of the condition graph's margin rows (x_{k+i} - lower, upper - x_{k+i})
         self.lower = (
             None if lower is None else torch.as_tensor(lower, dtype=f64, device=dev).reshape(-1)
@@ -163,7 +220,8 @@ class QuadraticDecrease:
         self.upper = (
             None if upper is None else torch.as_tensor(upper, dtype=f64, device=dev).reshape(-1)
         )
-        self.lambdas = tuple(float(v) for v in lambdas)
+        self.lambda_grid = tuple(float(t) for t in lambda_grid)
+        self.lambda_refine = tuple(float(h) for h in lambda_refine)
 
     def bound(
         self, lo: torch.Tensor, up: torch.Tensor, rho: float | None = None
@@ -232,45 +290,68 @@ class QuadraticDecrease:
         m, r = 0.5 * (lo + up), 0.5 * (up - lo)
         plain = (a * m[:, None]).sum(2) - (a.abs() * r[:, None]).sum(2) + b  # min_box a x + b
         gap = (V_ub - rho).clamp(min=1e-12)  # [B]
-        best = plain.clone()
-        lam_used = torch.zeros_like(plain)
-        todo = (plain < 0).nonzero()  # (box, row) pairs the plain bound does not prove
-        if len(todo) > 0:
-            bi, ri = todo[:, 0], todo[:, 1]
+        best, lam_used = plain.clone(), torch.zeros_like(plain)
+        bestF, lamF = neg_F_lb.clone(), torch.zeros_like(neg_F_lb)
+        search = self.lambda_grid, self.lambda_refine
+
+        def steps(refining: bool) -> int:
+            return self.iters if refining else self.search_iters
+
+        def margin_rows(bi: torch.Tensor, ri: torch.Tensor) -> None:
+            """Search the multipliers of margin rows ``(bi, ri)`` (box, row), in place."""
+            if len(bi) == 0:
+                return
             ai, bb = a[bi, ri], b[bi, ri]
-            lam0 = -plain[bi, ri] / gap[bi]
-            lo_i, up_i = lo[bi], up[bi]
-            for f in self.lambdas:
-                lam = f * lam0  # [T]
+
+            def value(lam, sel, refining):
                 # min_box a x + b + lam (V - rho) = -max_box[-lam x^T Q x + (2 lam Q x* - a) x]
                 #                                    + b + lam x*^T Q x* - lam rho
+                box = bi[sel]
                 Hh = -lam[:, None, None] * Q
-                gg = 2.0 * lam[:, None] * Qx - ai
-                cm = concave_box_max(Hh, gg, torch.zeros_like(lam), lo_i, up_i, self.iters)
-                val = -cm + bb + lam * (v0 - rho)
-                take = val > best[bi, ri]
-                best[bi[take], ri[take]] = val[take]
-                lam_used[bi[take], ri[take]] = lam[take]
+                gg = 2.0 * lam[:, None] * Qx - ai[sel]
+                cm = concave_box_max(
+                    Hh, gg, torch.zeros_like(lam), lo[box], up[box], steps(refining)
+                )
+                return -cm + bb[sel] + lam * (v0 - rho)
+
+            best[bi, ri], lam_used[bi, ri] = dual_search(
+                value, -plain[bi, ri] / gap[bi], plain[bi, ri], *search
+            )
+
         # -F: -F >= -(q + cross); min_box[-q - cross + lam (V - rho)]
         #   = -max_box[x^T (H - lam Q) x + (g + 2 lam Q x*) x + c - lam x*^T Q x*] - cross - lam rho
-        bestF, lamF = neg_F_lb.clone(), torch.zeros_like(neg_F_lb)
-        fi = (neg_F_lb < 0).nonzero().reshape(-1)
+        # a box inside the level set (V <= V_ub <= rho) gains nothing from any lambda > 0
+        straddles = V_ub > rho
+        fi = ((neg_F_lb < 0) & straddles).nonzero().reshape(-1)
         if len(fi) > 0:
-            lam0 = -neg_F_lb[fi] / gap[fi]
-            for f in self.lambdas:
-                lam = f * lam0
+
+            def decrease_row(lam, sel, refining):
+                box = fi[sel]
                 qm = quadratic_box_max(
-                    H[fi] - lam[:, None, None] * Q,
-                    g[fi] + 2.0 * lam[:, None] * Qx,
-                    c[fi] - lam * v0,
-                    lo[fi],
-                    up[fi],
-                    self.iters,
+                    H[box] - lam[:, None, None] * Q,
+                    g[box] + 2.0 * lam[:, None] * Qx,
+                    c[box] - lam * v0,
+                    lo[box],
+                    up[box],
+                    steps(refining),
                 )
-                val = -qm - cross[fi] - lam * rho
-                take = val > bestF[fi]
-                bestF[fi[take]] = val[take]
-                lamF[fi[take]] = lam[take]
+                return -qm - cross[box] - lam * rho
+
+            bestF[fi], lamF[fi] = dual_search(
+                decrease_row, -neg_F_lb[fi] / gap[fi], neg_F_lb[fi], *search
+            )
+        # A box is proven only if every row is: search each box's worst margin row first, and
+        # the rest only for boxes whose searched rows all came out >= 0 (the others keep their
+        # plain bounds, which are sound, only looser).
+        boxes = torch.arange(B, device=lo.device)
+        worst = plain.argmin(dim=1)
+        first = (plain[boxes, worst] < 0) & straddles
+        margin_rows(boxes[first], worst[first])
+        alive = (bestF >= 0) & (best[boxes, worst] >= 0) & straddles
+        rest = (plain < 0) & alive[:, None]
+        rest[boxes, worst] = False
+        todo = rest.nonzero()
+        margin_rows(todo[:, 0], todo[:, 1])
         cond = torch.cat([bestF[:, None], best], dim=1)
         lam_all = torch.cat([lamF[:, None], lam_used], dim=1)
         xmax = torch.maximum(lo.abs(), up.abs())
