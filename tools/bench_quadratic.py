@@ -68,20 +68,25 @@ def run_one(path: Path, timeout: float | None, search4: bool = False) -> dict:
     search (set on the run's :class:`QuadraticDecrease` through ``ConditionGraph.quadratic``)."""
     from lyapverify import verify
     from lyapverify.bab import ConditionGraph
+    from lyapverify.bounds.quadratic import FOUR_MULTIPLES
 
-    build = ConditionGraph.quadratic
+    kw = {"timeout": timeout} if timeout else {}
+    if not search4:
+        r = verify(path, **kw)
+    else:
+        build = ConditionGraph.quadratic
 
-    def quadratic(self, method="crown"):
-        q = build(self, method)
-        if q is not None and search4:
-            q.lambda_grid, q.lambda_refine = (-1.0, 0.0, 1.0, 2.0), ()
-        return q
+        def quadratic(self, method="crown"):
+            q = build(self, method)
+            if q is not None:
+                q.lambda_grid, q.lambda_refine = FOUR_MULTIPLES
+            return q
 
-    ConditionGraph.quadratic = quadratic
-    try:
-        r = verify(path, **({"timeout": timeout} if timeout else {}))
-    finally:
-        ConditionGraph.quadratic = build
+        ConditionGraph.quadratic = quadratic
+        try:
+            r = verify(path, **kw)
+        finally:
+            ConditionGraph.quadratic = build
     return {
         "status": r.status,
         "domains": int(r.bab.get("domains", 0)),

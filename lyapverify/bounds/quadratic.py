@@ -127,12 +127,19 @@ def quadratic_box_max(
     return concave_box_max(Hc, gc, cc, lo, up, iters) + lp * (r * r).sum(dim=1)
 
 
+# the multiplier search of step 5: log2 grid of lambda / lambda_0, then refinement half-widths
+LAMBDA_GRID = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+LAMBDA_REFINE = (1.5, 0.75, 0.375)
+# the earlier search, four multiples 0.5, 1, 2, 4 of lambda_0 (a baseline for benchmarks)
+FOUR_MULTIPLES = ((-1.0, 0.0, 1.0, 2.0), ())
+
+
 def dual_search(
     evaluate: Any,
     lam0: torch.Tensor,
     start: torch.Tensor,
-    grid: Sequence[float] = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
-    refine: Sequence[float] = (1.5, 0.75, 0.375),
+    grid: Sequence[float] = LAMBDA_GRID,
+    refine: Sequence[float] = LAMBDA_REFINE,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The best of the multipliers ``lambda = lam0 2^t`` (step 5), per row: ``[T]`` each.
 
@@ -180,7 +187,7 @@ class QuadraticDecrease:
     eq:generalized_loss. ``iters``: FISTA steps of the box maximisations;
     ``search_iters``: FISTA steps for each multiplier of the grid (the refinement uses ``iters``);
     ``lambda_grid``, ``lambda_refine``: the conditional rows' multiplier search
-    (:func:`dual_search`; ``(-1, 0, 1, 2), ()`` is the earlier search: the multiples 0.5, 1, 2, 4).
+    (:func:`dual_search`; :data:`FOUR_MULTIPLES` is the earlier search).
     """
 
     def __init__(
@@ -196,8 +203,8 @@ class QuadraticDecrease:
         lower: torch.Tensor | None = None,
         upper: torch.Tensor | None = None,
         search_iters: int = 20,
-        lambda_grid: Sequence[float] = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0),
-        lambda_refine: Sequence[float] = (1.5, 0.75, 0.375),
+        lambda_grid: Sequence[float] = LAMBDA_GRID,
+        lambda_refine: Sequence[float] = LAMBDA_REFINE,
     ):
         self.states = states
         self.M = len(sigma)
