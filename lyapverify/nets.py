@@ -288,6 +288,14 @@ class NeuralLyapunov(nn.Module):
         """``eps I + R^T R: [n, n]`` (the identity is a buffer: no ``EyeLike`` in the graph)."""
         return self.eps * self.eye + self.R.T @ self.R
 
+    def local_rows(self) -> torch.Tensor:
+        """``G: [p + n, n]`` with ``V(x* + d) = ||G d||_1`` for small ``d``: phi's Jacobian at
+        x* stacked on Q (exact while no unit of phi changes its linear piece); detached."""
+        with torch.enable_grad():
+            J = torch.autograd.functional.jacobian(self.phi, self.x_eq)
+        n = self.x_eq.shape[1]
+        return torch.cat([J.reshape(-1, n), self.Q()], dim=0).detach()
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         dphi = self.phi(x) - self.phi(self.x_eq)
         z = (x - self.x_eq) @ self.Q()

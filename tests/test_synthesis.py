@@ -371,6 +371,56 @@ def test_local_loss_zero_for_lqr_and_positive_for_unstable_gain(tmp_path):
         _check_local_loss(build(_spec(d, tmp_path), seed=0))
 
 
+def test_l1_ball_vertices_hold_the_worst_direction():
+    """The linearised condition ||G A d||_1 / ||G d||_1 is worst at a vertex of the local
+    unit ball: a dense scan of the circle (n = 2) and random directions (n = 3) never
+    beat the vertices, the 2-D scan reaches them, and each vertex zeroes n - 1 rows of G."""
+    g = torch.Generator().manual_seed(0)
+    for n, r in ((2, 3), (2, 5), (3, 4)):
+        for _ in range(5):
+            G = torch.randn(r, n, generator=g, dtype=torch.float64)
+            A = torch.randn(n, n, generator=g, dtype=torch.float64)
+            D = losses.l1_ball_vertices(G)
+            assert D.shape == (2 * math.comb(r, n - 1), n)
+            assert torch.allclose(D.abs().amax(1), torch.ones(len(D), dtype=D.dtype))
+            zeros = ((D @ G.T).abs() < 1e-9 * (D @ G.T).abs().amax(1, keepdim=True)).sum(1)
+            assert bool((zeros >= n - 1).all())
+
+            def ratio(d, G=G, A=A):
+                return (d @ (G @ A).T).abs().sum(1) / (d @ G.T).abs().sum(1)
+
+            if n == 2:
+                t = torch.linspace(0, 2 * math.pi, 200001, dtype=torch.float64)
+                d = torch.stack([t.cos(), t.sin()], 1)
+            else:
+                d = torch.randn(200000, n, generator=g, dtype=torch.float64)
+            best, scan = float(ratio(D).max()), float(ratio(d).max())
+            assert scan <= best * (1 + 1e-12)
+            if n == 2:
+                assert scan >= best * (1 - 1e-4)
+
+
+def test_local_vertices_loss_finds_the_l1_corner(tmp_path):
+    """A neural V that is eps ||x||_1 near x* (phi flat) has corners on the axes; the LQR
+    loop moves x_2 there while x_1 barely changes, so V rises at the corner. The vertices
+    loss sees it; every sampled state of the hole's edge is at most as bad as the worst
+    vertex (the loop is linear)."""
+    from lyapverify.synthesis.runner import build
+
+    local = {"weight": 1.0, "mode": "vertices", "radius": [1.0, 4.0]}
+    d = _linear_spec(tmp_path, lyapunov={"type": "neural", "hidden": [4]}, train={"local": local})
+    syn = build(_spec(d, tmp_path), seed=0)
+    with torch.no_grad():
+        syn.lyapunov.phi.layers[-1].weight.zero_()
+        syn.lyapunov.R.zero_()  # V = eps ||x - x*||_1
+    assert float(syn.local_loss().detach()) > 1e-3
+    with torch.no_grad():
+        F, _, V = syn._terms(syn._local_vertices())
+        Fs, _, Vs = syn._terms(syn._local_points(4096))
+    assert float((Fs / Vs).max()) <= float((F / V).max()) + 1e-9
+    assert float((Fs / Vs).max()) > 0.0  # the planted corner is a real violation
+
+
 def _check_local_loss(syn) -> None:
     assert float(syn.local_loss().detach()) == 0.0
     with torch.no_grad():
@@ -403,6 +453,11 @@ def _check_local_loss(syn) -> None:
         ({"bogus": 1}, "bogus"),
         ({"train": {"size": {"target": 1.5}}}, "train.size.target"),
         ({"train": {"local": {"radius": [4.0, 1.0]}}}, "train.local.radius"),
+        ({"train": {"local": {"mode": "vertices"}}}, "train.local.mode"),
+        (
+            {"lyapunov": {"type": "neural"}, "train": {"local": {"mode": "linear"}}},
+            "train.local.mode",
+        ),
     ],
 )
 def test_bad_spec_inputs_name_the_field(tmp_path, over, field):

@@ -178,11 +178,14 @@ class LocalSpec(StrictModel):
     Jacobian at each of ``points`` states near x* (its linear piece), P = C C^T (the
     linearisation of max F/V), averaged over the states; ``samples``: ``weight * mean
     relu(F(x) / V(x))`` on ``samples`` states with ``max_i |x_i - x*_i|`` uniform in
-    ``radius`` x origin_box, drawn afresh each step; ``auto``: linear when V is quadratic.
-    Training alpha throughout."""
+    ``radius`` x origin_box, drawn afresh each step; ``vertices`` (neural V): the same mean
+    at the vertices of V's local unit ball ``{d : ||G d||_1 <= 1}`` (V = ||G (x - x*)||_1 near
+    x*), where the linearised condition is worst, at three radii in ``radius`` x origin_box;
+    ``auto``: linear for a quadratic V, vertices for a neural one. Training alpha
+    throughout."""
 
     weight: NonNegativeFloat = 0.0
-    mode: Literal["auto", "linear", "samples"] = "auto"
+    mode: Literal["auto", "linear", "samples", "vertices"] = "auto"
     samples: int = 2048
     points: int = 16  # linear: states near x* whose Jacobians are used
     radius: tuple[PositiveFloat, PositiveFloat] = (1.0, 4.0)
@@ -411,6 +414,12 @@ class SynthesizeSpec(StrictModel):
                     "controller.hidden",
                     f"lqr initialisation needs widths >= 2 m = {2 * int(system.m)}, got {hidden}",
                 )
+        need = {"linear": "quadratic", "vertices": "neural"}.get(self.train.local.mode)
+        if need is not None and self.lyapunov_type != need:
+            raise field_error(
+                "train.local.mode",
+                f"{self.train.local.mode} needs a {need} lyapunov, got {self.lyapunov_type}",
+            )
 
     def _check_init(self, n: int, m: int) -> None:
         import numpy as np

@@ -79,6 +79,25 @@ def linearised_excess(
     return torch.relu(torch.linalg.eigvalsh(0.5 * (S + S.transpose(1, 2)))).sum(1)
 
 
+def l1_ball_vertices(G: torch.Tensor, rtol: float = 1e-9) -> torch.Tensor:
+    """Vertices of ``{d : ||G d||_1 <= 1}`` for ``G: [r, n]`` of rank n, as directions scaled
+    to ``max_i |d_i| = 1``: ``[K, n]``. A vertex lies on n - 1 independent kink planes
+    ``g_i^T d = 0``, so every (n - 1)-subset of rows whose null space is a line gives ``+-d``.
+    On the boundary ``||G d||_1 = 1`` the linearised eq:generalized_loss is convex in d
+    (sigma >= 0), so its maximum over that boundary is at one of these vertices."""
+    r, n = G.shape
+    if n == 1:
+        d = torch.ones(1, 1, dtype=G.dtype, device=G.device)
+        return torch.cat([d, -d])
+    subsets = torch.combinations(torch.arange(r, device=G.device), n - 1)  # [S, n - 1]
+    _, s, Vh = torch.linalg.svd(G[subsets], full_matrices=True)  # G[subsets]: [S, n - 1, n]
+    d = Vh[:, -1, :]  # [S, n]: null direction of each subset
+    line = s[:, -1] > rtol * float(G.abs().max())  # the subset's rows are independent
+    d = d[line]
+    d = d / d.abs().amax(dim=1, keepdim=True)
+    return torch.cat([d, -d])
+
+
 def region_loss(V_candidates: torch.Tensor, rho: float | torch.Tensor) -> torch.Tensor:
     """§6 ``L_region = sum_j relu(V(x_j) / rho - 1)``: ``V_candidates: [N]`` -> scalar."""
     return torch.relu(V_candidates.reshape(-1) / rho - 1.0).sum()

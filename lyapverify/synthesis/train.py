@@ -28,6 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from lyapverify import nets
 from lyapverify.attack import find_counterexamples
 from lyapverify.certificate import closed_loop_step
 from lyapverify.synthesis import losses
@@ -198,14 +199,31 @@ class Synthesizer:
     def local_loss(self) -> torch.Tensor:
         """Decrease near x* (``train.local``; see LocalSpec): linearised or sampled."""
         lc = self.spec.train.local
-        quad = hasattr(self.lyapunov, "Q")
-        if lc.mode == "linear" or (lc.mode == "auto" and quad):
-            if not quad:
-                raise ValueError("train.local.mode linear needs a quadratic lyapunov")
+        quad = isinstance(self.lyapunov, nets.QuadraticLyapunov)
+        rows = hasattr(self.lyapunov, "local_rows")
+        mode = lc.mode
+        if mode == "auto":
+            mode = "linear" if quad else "vertices" if rows else "samples"
+        if mode == "linear" and not quad:
+            raise ValueError("train.local.mode linear needs a quadratic lyapunov")
+        if mode == "vertices" and not rows:
+            raise ValueError("train.local.mode vertices needs a neural lyapunov")
+        if mode == "linear":
             return self._local_linear()
-        x = self._local_points(int(lc.samples))
+        x = self._local_vertices() if mode == "vertices" else self._local_points(int(lc.samples))
         F, _, V = self._terms(x)
         return torch.relu(F / V.clamp_min(1e-30)).mean()
+
+    def _local_vertices(self) -> torch.Tensor:
+        """``[3 K, n]``: the K vertices of V's local unit ball (:func:`losses.l1_ball_vertices`
+        of ``local_rows``), each at three radii spaced geometrically over ``radius`` x
+        origin_box. The linearised condition is worst at a vertex, and a vertex is a
+        direction that uniform samples of the hole's edge almost never hit."""
+        lc = self.spec.train.local
+        D = losses.l1_ball_vertices(self.lyapunov.local_rows())  # [K, n]
+        lo, hi = (float(r) * max(self.hole, 1e-3) for r in lc.radius)
+        r = torch.logspace(math.log10(lo), math.log10(hi), 3, dtype=D.dtype, device=D.device)
+        return self.center.reshape(1, -1) + (r.reshape(-1, 1, 1) * D).reshape(-1, D.shape[1])
 
     def _local_points(self, k: int) -> torch.Tensor:
         """``[k, n]`` states with ``max_i |x_i - x*_i|`` uniform in ``radius`` x origin_box."""
