@@ -128,6 +128,11 @@ class BaBConfig:
     # exact-V bounds when V is quadratic (bounds/quadratic.py): auto (with the conditional
     # rows over box ∩ {V <= rho}) | bounds (without them) | off
     quadratic: str = "auto"
+    # selective alpha-CROWN (method crown only): the boxes CROWN leaves open whose decrease
+    # side is within alpha_gap (relative, see decrease_gap) of proven are re-bounded by
+    # alpha-CROWN with alpha_iterations Adam steps (0: off)
+    alpha_gap: float = 0.0
+    alpha_iterations: int = 20
 
     @classmethod
     def from_spec(cls, v: Any, seed: int = 0) -> BaBConfig:
@@ -465,6 +470,14 @@ def margins(
     lvl_raw = lb64[:, -1] + offset
     lvl = lvl_raw - tau * scale[:, -1]
     return dec, lvl, dec_raw, lvl_raw
+
+
+def decrease_gap(lb: torch.Tensor, scale: torch.Tensor, tol: float) -> torch.Tensor:
+    """``[B]``: ``min_s (lb_s + tol) / scale_s`` over the decrease rows (``-F`` and the
+    margins; ``lb, scale: [B, K]``): how far, relative to each row's magnitude, the box's
+    decrease side is from holding (>= 0: it holds by the bounds as computed)."""
+    lb64 = torch.nan_to_num(lb[:, :-1].double(), nan=-math.inf)
+    return ((lb64 + tol) / scale[:, :-1].double()).min(dim=1).values
 
 
 def split_scores(
@@ -997,6 +1010,37 @@ class BranchAndBound:
                 prev = state.stats.get("conditional_rho")
                 state.stats["conditional_rho"] = rho if prev is None else min(float(prev), rho)
 
+    def _alpha_pass(
+        self, state: BaBState, boxes: Boxes, idx: torch.Tensor, ub: torch.Tensor, dtype
+    ) -> None:
+        """Raise ``lb`` of ``boxes[idx]`` (in place) by alpha-CROWN (``alpha_gap``): each
+        row keeps the larger of its bound and alpha-CROWN's. Rows stop once past what the
+        float rule needs (``tau * scale - tol``); the level row is not optimised (these
+        boxes are picked for their decrease side). Intermediate bounds stay CROWN's: on the
+        quadrotor's open boxes that proves as many boxes at about 0.7x the cost, and on the
+        small graphs it cuts the per-call cost several times (docs/verify.md).
+        ``ub: [len(boxes), K]`` sets the scale."""
+        tau = _tau(dtype, self.config)
+        target = (tau * boxes.scale[idx].double() - self.tol).to(boxes.lb.dtype)
+        target[:, -1] = -math.inf
+        gph = self.graph.graph(dtype)
+        t0 = time.perf_counter()
+        res = gph.bound(
+            boxes.lo[idx],
+            boxes.up[idx],
+            method="alpha-crown",
+            need_upper=False,
+            alpha_iterations=int(self.config.alpha_iterations),
+            optimize_intermediate=False,
+            target=target,
+            return_magnitude=True,
+        )
+        self._bound_s += time.perf_counter() - t0
+        sel = boxes.select(idx)
+        self._combine(sel, res.lb, ub[idx], res.magnitude)
+        boxes.lb[idx], boxes.scale[idx] = sel.lb, sel.scale
+        state.stats["alpha_domains"] = state.stats.get("alpha_domains", 0) + len(idx)
+
     def _decide(self, boxes: Boxes, dtype: torch.dtype, offset: float):
         tau = _tau(dtype, self.config)
         dec, lvl, dec_raw, lvl_raw = margins(boxes.lb, boxes.scale, offset, self.tol, tau)
@@ -1042,6 +1086,12 @@ class BranchAndBound:
                 if self.quad is not None and bool((~p2).any()):
                     self._quadratic_pass(state, sub, (~p2).nonzero().reshape(-1), dtype, rho)
                     p2, n2, _ = self._decide(sub, dtype, offset)
+                if cfg.alpha_gap > 0 and cfg.method == "crown":
+                    gap = decrease_gap(sub.lb, sub.scale, self.tol)
+                    pick = ~p2 & ~n2 & (gap >= -float(cfg.alpha_gap))
+                    if bool(pick.any()):
+                        self._alpha_pass(state, sub, pick.nonzero().reshape(-1), sub_ub, dtype)
+                        p2, n2, _ = self._decide(sub, dtype, offset)
                 done = batch.select(proven.nonzero().reshape(-1))
                 if len(done) > 0:
                     out.leaves[dtype].append(done)

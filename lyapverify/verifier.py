@@ -163,7 +163,16 @@ def spec_hash(spec: Any) -> str:
     data.pop("roa", None)
     data.pop("rho", None)
     ver = dict(data.get("verifier") or {})
-    for k in ("timeout", "checkpoint_interval", "threads", "sample_check"):
+    # alpha_gap / alpha_iterations choose which sound bounds close a box, not what a proven
+    # box means: a tree grown without them goes on with them (and the other way round)
+    for k in (
+        "timeout",
+        "checkpoint_interval",
+        "threads",
+        "sample_check",
+        "alpha_gap",
+        "alpha_iterations",
+    ):
         ver.pop(k, None)
     data["verifier"] = ver
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
@@ -436,6 +445,7 @@ def _verify_problem(
     for k in (
         "crown_domains",
         "quadratic_domains",
+        "alpha_domains",
         "fp64_domains",
         "max_frontier",
         "attacks",

@@ -399,6 +399,68 @@ def test_continue_mode_without_violations_is_verified(lqr_graph):
     assert math.isclose(res.proven_volume, res.region_volume, rel_tol=1e-9)
 
 
+# --------------------------------------------------------------------------------------
+# selective alpha-CROWN (alpha_gap)
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def relu_clamp_graph():
+    """M = 3, the clamp written with ReLUs (unstable neurons for alpha-CROWN to tighten)."""
+    return ConditionGraph(make_problem(M=3, dom=2.0, clamp="relu"), rho_graph=12.0)
+
+
+def test_alpha_pass_only_raises_bounds_and_proves_more(relu_clamp_graph):
+    """On CROWN-bounded boxes, the alpha pass leaves every row's lb at least where it was
+    and proves boxes CROWN did not; its bounds hold at sampled points of each box."""
+    g = relu_clamp_graph
+    bab = BranchAndBound(g, fast_config(quadratic="off", alpha_gap=1.0))
+    gen = torch.Generator().manual_seed(0)
+    c = 4.0 * torch.rand(512, 2, generator=gen) - 2.0
+    w = 0.05 + 0.3 * torch.rand(512, 1, generator=gen)
+    lo, up = (c - w).clamp(-2.0, 2.0), (c + w).clamp(-2.0, 2.0)
+    r = g.graph(torch.float32).bound(lo, up, method="crown", need_upper=False)
+    boxes = Boxes(
+        lo, up, torch.full_like(r.lb, -math.inf), torch.ones(512, g.K, dtype=torch.float64)
+    )
+    bab._combine(boxes, r.lb, r.ub, None)
+    before, _, _ = bab._decide(boxes, torch.float32, 0.0)
+    lb0 = boxes.lb.clone()
+    state = BaBState(2, g.K, torch.float32, "cpu")
+    bab._bound_s = 0.0  # set per step by _step
+    idx = (~before).nonzero().reshape(-1)
+    bab._alpha_pass(state, boxes, idx, r.ub, torch.float32)
+    assert state.stats["alpha_domains"] == len(idx) > 0
+    assert bool((boxes.lb >= lb0).all())
+    after, _, _ = bab._decide(boxes, torch.float32, 0.0)
+    assert bool((after >= before).all()) and int(after.sum()) > int(before.sum())
+    # containment: the raised bounds are below the graph's value at points of the boxes
+    x = lo[idx, None] + (up - lo)[idx, None] * torch.rand(len(idx), 64, 2, generator=gen)
+    with torch.no_grad():
+        y = g.graph(torch.float32).forward(x.reshape(-1, 2)).reshape(len(idx), 64, -1)
+    assert bool((y >= boxes.lb[idx, None] - 1e-5 * (1 + y.abs())).all())
+
+
+def test_alpha_gap_search_is_sound_and_finds_a_planted_violation(relu_clamp_graph):
+    bab = BranchAndBound(relu_clamp_graph, fast_config(quadratic="off", alpha_gap=1.0))
+    res, state = bab.run(12.0, progress=False)
+    assert res.status == "verified" and res.stats["alpha_domains"] > 0
+    leaves = Boxes.cat([b for parts in state.leaves.values() for b in parts])
+    g = torch.Generator().manual_seed(1)
+    idx = torch.randint(0, len(leaves), (4000,), generator=g)
+    lo, up = leaves.lo[idx].double(), leaves.up[idx].double()
+    x = lo + (up - lo) * torch.rand(lo.shape, generator=g, dtype=torch.float64)
+    rc = recheck_by_simulation(relu_clamp_graph.problem, x[x.abs().amax(1) >= 0.01], rho=12.0)
+    assert not bool(rc.confirmed.any())
+    # the weakened law: the alpha pass must not hide its violation
+    s, K, P = lqr_pendulum()
+    p = make_problem(M=1, controller=WeakenedController(K))
+    gw = ConditionGraph(p, rho_graph=12.0)
+    res, _ = BranchAndBound(gw, fast_config(quadratic="off", alpha_gap=1.0)).run(
+        12.0, progress=False
+    )
+    assert res.status == "falsified"
+    assert simulate_violation(p, res.counterexample["x"], 12.0) > 0
+
+
 def test_quadratic_pass_takes_a_bound_only_where_it_proves_more(lqr_graph):
     """White box, with a stub for the exact-V bounds: a larger lb whose rounding scale is
     huge is not taken (it proves less under the float rule), and the conditional rows are
@@ -440,3 +502,21 @@ def test_quadratic_pass_takes_a_bound_only_where_it_proves_more(lqr_graph):
     assert bool((boxes.lb[1, 1 : K - 1] == 0.5).all())
     assert bool((boxes.lb[[0, 2], 1 : K - 1] == -1.0).all())
     assert state.stats.get("conditional_rho") == 1.0
+
+
+@pytest.mark.parametrize(
+    ("extra", "field"),
+    [
+        (", alpha_gap: -0.1", "verifier.alpha_gap"),
+        (", alpha_iterations: 0", "verifier.alpha_iterations"),
+    ],
+)
+def test_bad_alpha_setting_is_one_line_exit_2(tmp_path, capsys, extra, field):
+    from batch_specs import verify_spec
+
+    from lyapverify.cli import main
+
+    spec = verify_spec(tmp_path, "bad", 5.0, extra_verifier=extra)
+    assert main(["run", str(spec), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and field in err[0] and "bad.yaml" in err[0]

@@ -282,6 +282,26 @@ def test_resume_at_another_rho_keeps_the_tree(tmp_path, monkeypatch):
             assert simulate_violation(problem_of(spec), x, rho) > 0
 
 
+def test_resume_with_the_alpha_pass_keeps_the_tree(tmp_path, monkeypatch):
+    """alpha_gap chooses bounds, not what a proven box means: a tree grown without it is
+    resumed with it (same checkpoint, nothing proven lost), and the run is verified."""
+    spec = write_spec(tmp_path / "lqr.yaml", rho=12.0, extra_verifier=RESUME_VERIFIER)
+    out = tmp_path / "r.json"
+    with monkeypatch.context() as m:
+        _interrupt_after(m, 6)
+        assert main(["run", str(spec), "--json", str(out), "--no-progress"]) == 130
+    from lyapverify.bab import BaBState
+
+    ck = torch.load(_ckpt(out), weights_only=True)
+    proven0 = BaBState.from_state_dict(ck["bab_state"], "cpu").proven_volume()
+    write_spec(tmp_path / "lqr.yaml", rho=12.0, extra_verifier=RESUME_VERIFIER + ", alpha_gap: 0.5")
+    # a different spec hash would be refused in one line (exit 2)
+    assert main(["run", str(spec), "--json", str(out), "--no-progress", "--resume"]) == 0
+    r = json.loads(out.read_text())
+    assert r["status"] == "verified"
+    assert r["resumed"]["proven_volume"] == pytest.approx(proven0, rel=1e-12)
+
+
 @pytest.mark.slow
 def test_resume_after_sigkill_of_the_process(tmp_path):
     """A real kill -9 mid-run: the resumed run starts from the checkpoint and ends as an

@@ -241,6 +241,10 @@ class VerifierSpec(StrictModel):
     # exact-V bounds when V is quadratic: auto (with conditional rows over box ∩ {V <= rho}),
     # bounds (exact-V bounds only), off
     quadratic: Literal["auto", "bounds", "off"] = "auto"
+    # selective alpha-CROWN (method crown): boxes CROWN leaves open within alpha_gap (relative
+    # decrease gap, bab.decrease_gap) of proven get alpha_iterations of alpha-CROWN (0: off)
+    alpha_gap: NonNegativeFloat = 0.0
+    alpha_iterations: int = 20
 
     @field_validator(
         "batch_size",
@@ -255,6 +259,7 @@ class VerifierSpec(StrictModel):
         "max_frontier",
         "threads",
         "fp64_batch",
+        "alpha_iterations",
     )
     @classmethod
     def _positive(cls, v: int) -> int:

@@ -1,0 +1,106 @@
+#!/usr/bin/env python3
+"""Selective alpha-CROWN (``verifier.alpha_gap``) against CROWN alone, same run.
+
+    python tools/bench_alpha.py [--gap 0.1] [--specs a,b] [--repeat 1] [--timeout S] [--json OUT]
+
+Runs shipped verify specs in-process, once with ``alpha_gap: <gap>`` and once with
+``alpha_gap: 0`` (everything else as shipped; ROA Monte Carlo cut to 10^5 samples;
+``--timeout`` caps each run). Prints, per spec, status, BaB domains, alpha-CROWN boxes and
+verify time of both, and the ratios baseline / alpha (a lower bound when the baseline ends
+``unknown``). Spec names are relative to ``specs/`` (``candidates/quadrotor2d_M1`` works).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SPECS = ["pendulum_M3", "path_tracking_M3", "quadrotor2d_lqr_M1", "quadrotor2d_M1"]
+
+
+def alpha_spec(name: str, gap: float, out_dir: Path) -> Path:
+    """``specs/<name>.yaml`` with ``verifier.alpha_gap: <gap>``, written to ``out_dir``."""
+    text = (REPO / "specs" / f"{name}.yaml").read_text()
+    models = f"{(REPO / 'models').resolve()}/"
+    text = text.replace("../../models/", models).replace("../models/", models)
+    text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
+    m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
+    inner = re.sub(r"alpha_gap:\s*[^,}]+,?\s*", "", m.group(1) if m else "").strip().rstrip(",")
+    inner = (inner + ", " if inner else "") + f"alpha_gap: {gap}"
+    if m:
+        text = text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
+    else:
+        text += f"\nverifier: {{{inner}}}\n"
+    path = out_dir / f"{name.replace('/', '_')}_gap{gap}.yaml"
+    path.write_text(text)
+    return path
+
+
+def run_one(path: Path, timeout: float | None) -> dict:
+    from lyapverify import verify
+
+    r = verify(path, **({"timeout": timeout} if timeout else {}))
+    return {
+        "status": r.status,
+        "domains": int(r.bab.get("domains", 0)),
+        "alpha_domains": int(r.bab.get("alpha_domains", 0)),
+        "verify_s": float(r.timing.get("verify_s", float("nan"))),
+        "roa": None if r.roa is None else float(r.roa["volume"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gap", type=float, default=0.1, help="alpha_gap of the alpha run (> 0)")
+    ap.add_argument("--specs", default=",".join(SPECS))
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--timeout", type=float, default=None, help="seconds per run")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args(argv)
+    if not args.gap > 0:
+        ap.error(f"--gap must be > 0, got {args.gap}")
+    import torch
+
+    torch.set_num_threads(1)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.specs.split(","):
+            if not (REPO / "specs" / f"{name}.yaml").is_file():
+                ap.error(f"--specs: no specs/{name}.yaml")
+            res = {}
+            for key, gap in (("alpha", args.gap), ("crown", 0.0)):
+                spec = alpha_spec(name, gap, Path(tmp))
+                runs = [run_one(spec, args.timeout) for _ in range(args.repeat)]
+                best = dict(runs[0])
+                best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
+                res[key] = best
+            a, c = res["alpha"], res["crown"]
+            row = {
+                "spec": name,
+                "gap": args.gap,
+                "alpha": a,
+                "crown": c,
+                "domain_ratio": c["domains"] / max(a["domains"], 1),
+                "time_ratio": c["verify_s"] / max(a["verify_s"], 1e-9),
+            }
+            rows.append(row)
+            print(
+                f"{name:20s} alpha_gap {args.gap:g}: {a['status']:8s} {a['domains']:>9d} domains"
+                f" ({a['alpha_domains']} alpha) {a['verify_s']:7.1f} s"
+                f" | crown: {c['status']:8s} {c['domains']:>9d} domains {c['verify_s']:7.1f} s"
+                f" | crown/alpha domains {row['domain_ratio']:.2f}x time {row['time_ratio']:.2f}x",
+                flush=True,
+            )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
