@@ -15,10 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import statistics
 import sys
 import tempfile
 from pathlib import Path
+
+from bench_quadratic import median_of, ratio_row  # tools/ is sys.path[0]
 
 REPO = Path(__file__).resolve().parents[1]
 SPECS = ["pendulum_M3", "path_tracking_M3", "quadrotor2d_lqr_M1", "quadrotor2d_M1"]
@@ -76,19 +77,9 @@ def main(argv: list[str] | None = None) -> int:
             res = {}
             for key, gap in (("alpha", args.gap), ("crown", 0.0)):
                 spec = alpha_spec(name, gap, Path(tmp))
-                runs = [run_one(spec, args.timeout) for _ in range(args.repeat)]
-                best = dict(runs[0])
-                best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
-                res[key] = best
+                res[key] = median_of([run_one(spec, args.timeout) for _ in range(args.repeat)])
             a, c = res["alpha"], res["crown"]
-            row = {
-                "spec": name,
-                "gap": args.gap,
-                "alpha": a,
-                "crown": c,
-                "domain_ratio": c["domains"] / max(a["domains"], 1),
-                "time_ratio": c["verify_s"] / max(a["verify_s"], 1e-9),
-            }
+            row = ratio_row(name, a, c, gap=args.gap, alpha=a, crown=c)
             rows.append(row)
             print(
                 f"{name:20s} alpha_gap {args.gap:g}: {a['status']:8s} {a['domains']:>9d} domains"

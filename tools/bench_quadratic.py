@@ -96,6 +96,23 @@ def run_one(path: Path, timeout: float | None, search4: bool = False) -> dict:
     }
 
 
+def median_of(runs: list[dict]) -> dict:
+    """The first run's counts (deterministic) with the median verify time of all."""
+    best = dict(runs[0])
+    best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
+    return best
+
+
+def ratio_row(name: str, new: dict, base: dict, **labels) -> dict:
+    """One result row: both runs and the ratios base / new of domains and verify time."""
+    return {
+        "spec": name,
+        **labels,
+        "domain_ratio": base["domains"] / max(new["domains"], 1),
+        "time_ratio": base["verify_s"] / max(new["verify_s"], 1e-9),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1)
@@ -115,18 +132,9 @@ def main(argv: list[str] | None = None) -> int:
                 search4 = mode == "search4"
                 spec = quadratic_spec(name, "auto" if search4 else mode, Path(tmp))
                 runs = [run_one(spec, args.timeout, search4) for _ in range(args.repeat)]
-                best = dict(runs[0])
-                best["verify_s"] = statistics.median(r["verify_s"] for r in runs)
-                res[mode] = best
+                res[mode] = median_of(runs)
             a, o = res["auto"], res[args.baseline]
-            row = {
-                "spec": name,
-                "baseline": args.baseline,
-                "auto": a,
-                args.baseline: o,
-                "domain_ratio": o["domains"] / max(a["domains"], 1),
-                "time_ratio": o["verify_s"] / max(a["verify_s"], 1e-9),
-            }
+            row = ratio_row(name, a, o, baseline=args.baseline, auto=a, **{args.baseline: o})
             rows.append(row)
             print(
                 f"{name:18s} auto: {a['status']:8s} {a['domains']:>9d} domains {a['verify_s']:7.2f} s"
