@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 import tempfile
 from pathlib import Path
 
-from bench_quadratic import median_of, ratio_row  # tools/ is sys.path[0]
+from bench_quadratic import bench_text, median_of, ratio_row, row_line  # tools/ is sys.path[0]
 
 REPO = Path(__file__).resolve().parents[1]
 SPECS = ["pendulum_M3", "path_tracking_M3", "quadrotor2d_lqr_M1", "quadrotor2d_M1"]
@@ -27,17 +26,7 @@ SPECS = ["pendulum_M3", "path_tracking_M3", "quadrotor2d_lqr_M1", "quadrotor2d_M
 
 def alpha_spec(name: str, gap: float, out_dir: Path) -> Path:
     """``specs/<name>.yaml`` with ``verifier.alpha_gap: <gap>``, written to ``out_dir``."""
-    text = (REPO / "specs" / f"{name}.yaml").read_text()
-    models = f"{(REPO / 'models').resolve()}/"
-    text = text.replace("../../models/", models).replace("../models/", models)
-    text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
-    m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
-    inner = re.sub(r"alpha_gap:\s*[^,}]+,?\s*", "", m.group(1) if m else "").strip().rstrip(",")
-    inner = (inner + ", " if inner else "") + f"alpha_gap: {gap}"
-    if m:
-        text = text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
-    else:
-        text += f"\nverifier: {{{inner}}}\n"
+    text = bench_text((REPO / "specs" / f"{name}.yaml").read_text(), "alpha_gap", str(gap))
     path = out_dir / f"{name.replace('/', '_')}_gap{gap}.yaml"
     path.write_text(text)
     return path
@@ -81,13 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             a, c = res["alpha"], res["crown"]
             row = ratio_row(name, a, c, gap=args.gap, alpha=a, crown=c)
             rows.append(row)
-            print(
-                f"{name:20s} alpha_gap {args.gap:g}: {a['status']:8s} {a['domains']:>9d} domains"
-                f" ({a['alpha_domains']} alpha) {a['verify_s']:7.1f} s"
-                f" | crown: {c['status']:8s} {c['domains']:>9d} domains {c['verify_s']:7.1f} s"
-                f" | crown/alpha domains {row['domain_ratio']:.2f}x time {row['time_ratio']:.2f}x",
-                flush=True,
-            )
+            line = row_line(name, "alpha", a, "crown", c, row)
+            print(f"{line} ({a['alpha_domains']} alpha boxes)", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

@@ -37,6 +37,21 @@ SPECS = [
 ]
 
 
+def bench_text(text: str, key: str, value: str) -> str:
+    """A spec's text with absolute model paths, the ROA cut to 10^5 samples and
+    ``verifier.<key>: <value>`` (replacing the key's old value)."""
+    text = text.replace("../../models/", "../models/")  # specs/candidates/
+    text = text.replace("../models/", f"{(REPO / 'models').resolve()}/")
+    text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
+    m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
+    inner = m.group(1) if m else ""
+    inner = re.sub(rf'"?{key}"?:\s*[^,}}]+,?\s*', "", inner).strip().rstrip(",")
+    inner = (inner + ", " if inner else "") + f"{key}: {value}"
+    if m:
+        return text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
+    return text + f"\nverifier: {{{inner}}}\n"
+
+
 def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
     """``specs/<name>.yaml`` with V from ``lyapunov.pt`` as ``type: quadratic`` and
     ``verifier.quadratic: <mode>``, written to ``out_dir`` (absolute model paths)."""
@@ -47,17 +62,7 @@ def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
         f"lyapunov: {{type: quadratic, state_dict: {model}/lyapunov.pt}}",
         src,
     )
-    text = text.replace("../../models/", "../models/")  # specs/candidates/
-    text = text.replace("../models/", f"{(REPO / 'models').resolve()}/")
-    text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
-    m = re.search(r"(?m)^verifier: \{(.*)\}$", text)
-    inner = m.group(1) if m else ""
-    inner = re.sub(r'"?quadratic"?:\s*"?\w+"?,?\s*', "", inner).strip().rstrip(",")
-    inner = (inner + ", " if inner else "") + f"quadratic: {mode}"
-    if m:
-        text = text[: m.start()] + f"verifier: {{{inner}}}" + text[m.end() :]
-    else:
-        text += f"\nverifier: {{{inner}}}\n"
+    text = bench_text(text, "quadratic", mode)
     path = out_dir / f"{name.replace('/', '_')}_{mode}.yaml"
     path.write_text(text)
     return path
@@ -113,6 +118,18 @@ def ratio_row(name: str, new: dict, base: dict, **labels) -> dict:
     }
 
 
+def row_line(name: str, new_label: str, new: dict, base_label: str, base: dict, row: dict) -> str:
+    """``name  new: status domains s | base: status domains s | base/new ratios``."""
+
+    def run(label, r):
+        return f"{label}: {r['status']:8s} {r['domains']:>9d} domains {r['verify_s']:7.2f} s"
+
+    return (
+        f"{name:20s} {run(new_label, new)} | {run(base_label, base)}"
+        f" | {base_label}/{new_label} domains {row['domain_ratio']:.2f}x time {row['time_ratio']:.2f}x"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1)
@@ -136,13 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             a, o = res["auto"], res[args.baseline]
             row = ratio_row(name, a, o, baseline=args.baseline, auto=a, **{args.baseline: o})
             rows.append(row)
-            print(
-                f"{name:18s} auto: {a['status']:8s} {a['domains']:>9d} domains {a['verify_s']:7.2f} s"
-                f" | {args.baseline}: {o['status']:8s} {o['domains']:>9d} domains {o['verify_s']:7.2f} s"
-                f" | {args.baseline}/auto domains {row['domain_ratio']:.2f}x"
-                f" time {row['time_ratio']:.2f}x",
-                flush=True,
-            )
+            print(row_line(name, "auto", a, args.baseline, o, row), flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
