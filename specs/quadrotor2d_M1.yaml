@@ -1,12 +1,13 @@
 # 2D quadrotor, trained pair (M = 1): controller one hidden layer of 8 (LeakyReLU), V = x^T P x.
 # Written by `python tools/train_quadrotor2d.py --rho 0.7 --level sampled --face-weight 0 --pgd-levels top` (seed 0, 8000 steps, 383 s);
-# proven with the exact-V bounds at rho 0.72 (744 s, 6.5 M domains; docs/synthesis.md, 2D quadrotor).
+# verified with the exact-V bounds at rho 0.745 (docs/synthesis.md, 2D quadrotor; 3619 + 1188 s in
+# one --resume, 24.0 M domains; at 0.72: 64.06, 744 s, 6.5 M domains).
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../models/quadrotor2d_M1/controller.pt, hidden: [8], activation: leaky_relu}
 lyapunov: {type: quadratic, state_dict: ../models/quadrotor2d_M1/lyapunov.pt}
 condition: {M: 1, sigma: [1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
-rho: 0.72
+rho: 0.745
 verifier: {method: crown, timeout: 3600}
 roa: {samples: 1000000, trials: 10}
 seed: 0

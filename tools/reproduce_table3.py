@@ -9,9 +9,17 @@ sampling seeds). With ``--train-seeds N`` it also retrains each row's synthesis 
 seeds 0..N-1 (long: about 10-30 min per pendulum model on 2 CPU cores) and reports the mean
 +- std over training seeds of the certified volume (flagged as such).
 
+``--reports`` takes saved reports of ``lyapverify run specs/<system>_M<M>.yaml --json R``
+(the quadrotor rows take 12-70 min each on this CPU). A report stands in for a row only if it
+says ``verified`` and its exported condition graph has the same SHA-256 as the shipped spec's
+graph at the spec's rho (same models, condition, domain and level); otherwise the row is
+verified here. Such rows say ``from_report`` (and ``resumed`` when the report's run went on from
+a checkpoint: its times are that run's alone).
+
 usage:
   python tools/reproduce_table3.py [--systems pendulum path_tracking quadrotor2d] [--M 1 2 3]
                                    [--timeout S] [--json OUT] [--train-seeds N]
+                                   [--reports R.json ...]
 """
 
 from __future__ import annotations
@@ -60,6 +68,52 @@ def verify_row(spec: Path, timeout: float | None) -> dict:
         "verify_s": res.timing.get("verify_s", time.perf_counter() - t0),
         "total_s": time.perf_counter() - t0,
     }
+
+
+def graph_sha256(spec: Path) -> str:
+    """SHA-256 of the condition graph that ``lyapverify run spec`` exports and proves."""
+    from lyapverify.bab import ConditionGraph
+    from lyapverify.problem import problem_from_spec
+    from lyapverify.spec import load_spec
+
+    model = load_spec(spec).model
+    if model.rho_value is None:
+        raise ValueError(f"{spec}: rho is not fixed")
+    domain = None if model.domain is None else (model.domain.lower, model.domain.upper)
+    problem = problem_from_spec(model)
+    return ConditionGraph(problem, float(model.rho_value), seed=model.seed, domain=domain).sha256
+
+
+def report_row(spec: Path, reports: list[Path]) -> dict | None:
+    """The row from the first of ``reports`` that verified exactly this spec's graph, else
+    None (a report of other models or another level never stands in)."""
+    from lyapverify.spec import load_spec
+
+    saved = []
+    for path in reports:
+        rep = json.loads(path.read_text())
+        if rep.get("task") == "verify" and rep.get("status") == "verified":
+            saved.append((path, rep))
+    if not saved or load_spec(spec).model.rho_value is None:
+        return None
+    sha = graph_sha256(spec)
+    for path, rep in saved:
+        if (rep.get("export") or {}).get("sha256") != sha:
+            continue
+        roa, timing = rep.get("roa") or {}, rep.get("timing") or {}
+        return {
+            "status": rep["status"],
+            "rho": rep.get("rho"),
+            "volume": roa.get("volume"),
+            "std": roa.get("std"),
+            "trials": roa.get("trials"),
+            "verify_s": timing.get("verify_s"),
+            "total_s": timing.get("total_s"),
+            "from_report": str(path),
+            # a resumed run's times are its own, not the earlier runs' of the same tree
+            "resumed": bool(rep.get("resumed")),
+        }
+    return None
 
 
 def train_seeds(system: str, M: int, seeds: int, timeout: float | None) -> dict:
@@ -113,7 +167,19 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=None, help="verifier seconds per row")
     ap.add_argument("--train-seeds", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--reports",
+        nargs="+",
+        type=Path,
+        default=[],
+        help="saved `lyapverify run <spec> --json` reports to use for matching rows",
+    )
     args = ap.parse_args(argv)
+    for path in args.reports:  # one line, exit 2, before any work
+        try:
+            json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            ap.error(f"--reports: cannot read {path}: {type(err).__name__}")
     import torch
 
     torch.set_num_threads(1)
@@ -126,7 +192,8 @@ def main(argv=None) -> int:
             if paper:
                 row.update(paper_volume=paper[0], paper_std=paper[1], paper_verify_s=paper[2])
             if spec.is_file():
-                row.update(verify_row(spec, args.timeout))
+                saved = report_row(spec, args.reports) if args.reports else None
+                row.update(saved or verify_row(spec, args.timeout))
             else:
                 row["status"] = "not shipped"
             if args.train_seeds > 0:
@@ -145,6 +212,8 @@ def _line(r: dict) -> str:
         f"{r['system']} M={r['M']}: {r.get('status')} rho={r.get('rho')} "
         f"volume={fmt(r.get('volume'), 2)} +- {fmt(r.get('std'), 2)} "
         f"verify {fmt(r.get('verify_s'))} s"
+        + (f" (from report {r['from_report']})" if r.get("from_report") else "")
+        + (" (a resumed run: its own time only)" if r.get("resumed") else "")
     )
 
 
@@ -162,7 +231,7 @@ def table(rows: list[dict]) -> str:
                 f"{fmt(r.get('volume'))} +- {fmt(r.get('std'), 2)}",
                 f"{fmt(r.get('paper_volume'))} +- {fmt(r.get('paper_std'))}",
                 fmt(ONE_STEP.get(r["system"])) if r["M"] == 1 else "",
-                fmt(r.get("verify_s")),
+                fmt(r.get("verify_s")) + (" (resumed run)" if r.get("resumed") else ""),
                 fmt(r.get("paper_verify_s")),
                 f"{fmt(ts.get('volume_mean'))} +- {fmt(ts.get('volume_std'))} ({ts.get('seeds')})"
                 if ts and "volume_mean" in ts
