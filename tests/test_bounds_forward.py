@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from lyapverify.bounds import BoundedGraph
@@ -69,6 +69,10 @@ class DeepNet(torch.nn.Module):
     width=st.floats(0.01, 1.5),
     dtype=st.sampled_from([torch.float32, torch.float64]),
 )
+# x^16 then relu in float32: intermediates near 1e6..1e8, where float32 keeps only about
+# eps * magnitude (0.3..6 here) of absolute accuracy, which the BaB's float rule allows for
+@example(atoms=["square"] * 4 + ["relu"], seed=1, width=1.125, dtype=torch.float32)
+@example(atoms=["square"] * 4 + ["relu"], seed=1, width=1.5, dtype=torch.float32)
 def test_random_deep_compositions_sound(atoms, seed, width, dtype):
     bg = BoundedGraph(DeepNet(atoms, seed).to(dtype), input_shapes=(2,), dtype=dtype)
     g = torch.Generator().manual_seed(seed)
@@ -76,7 +80,10 @@ def test_random_deep_compositions_sound(atoms, seed, width, dtype):
     w = width * torch.rand(5, 2, generator=g, dtype=dtype)
     tol = 2e-4 if dtype == torch.float32 else 1e-9
     with torch.no_grad():
-        rf, _, _ = check_sound(bg, c - w, c + w, method="crown-forward", rtol=tol, atol=tol)
+        # sound up to the engine's documented float rounding, mag_tol * eps * magnitude
+        rf, _, _ = check_sound(
+            bg, c - w, c + w, method="crown-forward", rtol=tol, atol=tol, mag_tol=16
+        )
         ri = bg.bound(c - w, c + w, method="ibp")
     # intersected with IBP: never looser (up to the float rounding of the comparison)
     assert (rf.lb >= ri.lb - 1e-6 * (1 + ri.lb.abs())).all()
