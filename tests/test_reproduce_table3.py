@@ -70,3 +70,9 @@ def test_table_uses_the_report_and_bad_reports_exit_2(report, tmp_path, capsys):
         t3.main(["--systems", "path_tracking", "--reports", str(tmp_path / "nope.json")])
     assert err.value.code == 2
     assert "--reports" in capsys.readouterr().err
+    listed = tmp_path / "list.json"
+    listed.write_text("[1, 2]")
+    with pytest.raises(SystemExit) as err:
+        t3.main(["--systems", "path_tracking", "--reports", str(listed)])
+    assert err.value.code == 2
+    assert "not a `lyapverify run --json` report" in capsys.readouterr().err

@@ -177,9 +177,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     for path in args.reports:  # one line, exit 2, before any work
         try:
-            json.loads(path.read_text())
+            rep = json.loads(path.read_text())
         except (OSError, ValueError) as err:
             ap.error(f"--reports: cannot read {path}: {type(err).__name__}")
+        if not isinstance(rep, dict):
+            ap.error(f"--reports: {path} is not a `lyapverify run --json` report")
     import torch
 
     torch.set_num_threads(1)
