@@ -39,24 +39,26 @@ def _spec_copy(tmp_path: Path, rho: float | None = None) -> Path:
 
 
 def test_a_matching_report_stands_in_for_the_row(report, tmp_path):
-    row = t3.report_row(SPEC, [report])
+    row = t3.report_row(SPEC, t3.read_reports([report]))
     rep = json.loads(report.read_text())
     assert row is not None and row["from_report"] == str(report)
     assert row["rho"] == rep["rho"] and row["volume"] == rep["roa"]["volume"]
     # the same graph from a spec elsewhere (absolute paths) matches too
-    assert t3.report_row(_spec_copy(tmp_path), [report]) is not None
+    assert t3.report_row(_spec_copy(tmp_path), t3.read_reports([report])) is not None
 
 
 def test_a_report_of_another_level_or_status_does_not(report, tmp_path):
     rep = json.loads(report.read_text())
     lower = _spec_copy(tmp_path, rho=0.99 * float(rep["rho"]))
-    assert t3.report_row(lower, [report]) is None  # another level row: another graph
+    assert (
+        t3.report_row(lower, t3.read_reports([report])) is None
+    )  # another level row: another graph
     bad = tmp_path / "unknown.json"
     bad.write_text(json.dumps({**rep, "status": "unknown"}))
-    assert t3.report_row(SPEC, [bad]) is None
+    assert t3.report_row(SPEC, t3.read_reports([bad])) is None
     forged = tmp_path / "forged.json"
     forged.write_text(json.dumps({**rep, "export": {**rep["export"], "sha256": "0" * 64}}))
-    assert t3.report_row(SPEC, [forged]) is None
+    assert t3.report_row(SPEC, t3.read_reports([forged])) is None
 
 
 def test_table_uses_the_report_and_bad_reports_exit_2(report, tmp_path, capsys):

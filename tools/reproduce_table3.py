@@ -70,33 +70,37 @@ def verify_row(spec: Path, timeout: float | None) -> dict:
     }
 
 
-def graph_sha256(spec: Path) -> str:
-    """SHA-256 of the condition graph that ``lyapverify run spec`` exports and proves."""
+def read_reports(paths: list[Path]) -> list[tuple[Path, dict]]:
+    """The verified ``lyapverify run --json`` reports among ``paths``, each read once."""
+    saved = []
+    for path in paths:
+        rep = json.loads(path.read_text())
+        if rep.get("task") == "verify" and rep.get("status") == "verified":
+            saved.append((path, rep))
+    return saved
+
+
+def graph_sha256(spec: Path) -> str | None:
+    """SHA-256 of the condition graph that ``lyapverify run spec`` exports and proves (None
+    when rho is not fixed: the graph's level row is then not known before the search)."""
     from lyapverify.bab import ConditionGraph
     from lyapverify.problem import problem_from_spec
     from lyapverify.spec import load_spec
 
     model = load_spec(spec).model
     if model.rho_value is None:
-        raise ValueError(f"{spec}: rho is not fixed")
+        return None
     domain = None if model.domain is None else (model.domain.lower, model.domain.upper)
     problem = problem_from_spec(model)
     return ConditionGraph(problem, float(model.rho_value), seed=model.seed, domain=domain).sha256
 
 
-def report_row(spec: Path, reports: list[Path]) -> dict | None:
-    """The row from the first of ``reports`` that verified exactly this spec's graph, else
-    None (a report of other models or another level never stands in)."""
-    from lyapverify.spec import load_spec
-
-    saved = []
-    for path in reports:
-        rep = json.loads(path.read_text())
-        if rep.get("task") == "verify" and rep.get("status") == "verified":
-            saved.append((path, rep))
-    if not saved or load_spec(spec).model.rho_value is None:
+def report_row(spec: Path, saved: list[tuple[Path, dict]]) -> dict | None:
+    """The row from the first of ``saved`` (:func:`read_reports`) that verified exactly this
+    spec's graph, else None (a report of other models or another level never stands in)."""
+    sha = graph_sha256(spec) if saved else None
+    if sha is None:
         return None
-    sha = graph_sha256(spec)
     for path, rep in saved:
         if (rep.get("export") or {}).get("sha256") != sha:
             continue
@@ -182,6 +186,7 @@ def main(argv=None) -> int:
             ap.error(f"--reports: cannot read {path}: {type(err).__name__}")
         if not isinstance(rep, dict):
             ap.error(f"--reports: {path} is not a `lyapverify run --json` report")
+    saved = read_reports(args.reports)
     import torch
 
     torch.set_num_threads(1)
@@ -194,8 +199,7 @@ def main(argv=None) -> int:
             if paper:
                 row.update(paper_volume=paper[0], paper_std=paper[1], paper_verify_s=paper[2])
             if spec.is_file():
-                saved = report_row(spec, args.reports) if args.reports else None
-                row.update(saved or verify_row(spec, args.timeout))
+                row.update(report_row(spec, saved) or verify_row(spec, args.timeout))
             else:
                 row["status"] = "not shipped"
             if args.train_seeds > 0:
