@@ -251,8 +251,13 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{path}: {e}")
         rows.append(r)
         faces = ", ".join(f"{k} {v:.4f}" for k, v in r["face_levels"].items())
+        at_rho = (
+            "no fixed rho"
+            if r["rho"] is None
+            else f"rho {r['rho']} (volume {r['volume_at_rho']:.2f})"
+        )
         print(
-            f"{path}: rho {r['rho']} (volume {r['volume_at_rho']:.2f}); face levels {faces} "
+            f"{path}: {at_rho}; face levels {faces} "
             f"(volume below {r['volume_below_faces']:.2f}); sampled oracle level "
             f"{r['oracle_sampled_level']:.4f}; no controller can prove this V above "
             f"{min(min(r['face_levels'].values()), r['oracle_sampled_level']):.4f} "
