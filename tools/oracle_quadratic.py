@@ -41,6 +41,7 @@ sys.path.insert(0, str(REPO / "tools"))
 
 from train_quadrotor2d import face_level, uncontrolled_rows  # noqa: E402
 
+from lyapverify.attack import onto_faces  # noqa: E402
 from lyapverify.errors import UserError  # noqa: E402
 from lyapverify.problem import problem_from_spec  # noqa: E402
 from lyapverify.spec import load_spec  # noqa: E402
@@ -188,18 +189,16 @@ class Oracle:
     def samples(self, k: int, gen: torch.Generator, face_share: float = 0.3) -> torch.Tensor:
         """``[k, n]``: uniform in X, a share of them within 2 % of one face's width."""
         lo, up = self.lower.double(), self.upper.double()
-        n = lo.numel()
-        x = lo + (up - lo) * torch.rand(k, n, generator=gen, dtype=torch.float64)
+        x = lo + (up - lo) * torch.rand(k, lo.numel(), generator=gen, dtype=torch.float64)
         kf = int(k * face_share)
-        j = torch.randint(0, n, (kf,), generator=gen)
-        top = torch.randint(0, 2, (kf,), generator=gen).bool()
-        band = 0.02 * (up - lo)[j] * torch.rand(kf, generator=gen, dtype=torch.float64)
-        x[torch.arange(kf), j] = torch.where(top, up[j] - band, lo[j] + band)
+        face, mask = onto_faces(x[:kf], lo, up, gen)  # the attack's own face picker
+        inward = torch.sign((lo + up) / 2 - face)  # +1 on a lower face, -1 on an upper one
+        depth = 0.02 * (up - lo) * torch.rand(kf, 1, generator=gen, dtype=torch.float64)
+        x[:kf] = face + mask * inward * depth
         return x
 
 
-def report(spec_path: Path, samples: int, seed: int, chunk: int = 100_000) -> dict:
-    oracle = Oracle(problem_from_spec(load_spec(spec_path).model))
+def report(oracle: Oracle, spec_path: Path, samples: int, seed: int, chunk: int = 100_000) -> dict:
     gen = torch.Generator().manual_seed(seed)
     sampled, witness = math.inf, None
     for k in range(0, samples, chunk):
@@ -227,6 +226,7 @@ def report(spec_path: Path, samples: int, seed: int, chunk: int = 100_000) -> di
         "volume_below_faces": vol(face),
         "oracle_sampled_level": sampled,
         "oracle_witness": witness,
+        "oracle_level": min(face, sampled),
         "volume_below_oracle": vol(min(face, sampled)),
         "samples": samples,
         "seed": seed,
@@ -243,12 +243,15 @@ def main(argv: list[str] | None = None) -> int:
     if a.samples < 1:
         ap.error(f"--samples: expected a positive count, got {a.samples}")
     torch.set_num_threads(1)
-    rows = []
-    for path in a.specs:
+    oracles = []
+    for path in a.specs:  # every spec is checked before any sampling starts
         try:
-            r = report(path, a.samples, a.seed)
+            oracles.append(Oracle(problem_from_spec(load_spec(path).model)))
         except (UserError, ValueError) as e:  # one line naming the spec and the field
             ap.error(f"{path}: {e}")
+    rows = []
+    for path, oracle in zip(a.specs, oracles, strict=True):
+        r = report(oracle, path, a.samples, a.seed)
         rows.append(r)
         faces = ", ".join(f"{k} {v:.4f}" for k, v in r["face_levels"].items())
         at_rho = (
@@ -260,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{path}: {at_rho}; face levels {faces} "
             f"(volume below {r['volume_below_faces']:.2f}); sampled oracle level "
             f"{r['oracle_sampled_level']:.4f}; no controller can prove this V above "
-            f"{min(min(r['face_levels'].values()), r['oracle_sampled_level']):.4f} "
+            f"{r['oracle_level']:.4f} "
             f"(volume below {r['volume_below_oracle']:.2f})",
             flush=True,
         )
