@@ -119,3 +119,44 @@ def test_cli_bad_input_is_one_line(capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "condition.M" in err and "quadrotor2d_M2.yaml" in err
+
+
+CANDIDATE = REPO / "specs" / "candidates" / "quadrotor2d_M1.yaml"
+
+
+@pytest.fixture(scope="module")
+def candidate():
+    return _tool().Oracle(problem_from_spec(load_spec(CANDIDATE).model))
+
+
+def test_attack_finds_bad_states_below_the_sampled_level(candidate):
+    """The candidate V's bad set is thin: 2048 x 40 attack steps plus the pull along rays reach
+    a lower oracle-bad V than 100 000 samples (the check can fail: a search that climbs the
+    wrong way, or a pull that leaves the bad set, does not get below the samples)."""
+    tool = _tool()
+    g = torch.Generator().manual_seed(0)
+    sampled, _ = tool.lowest_bad(candidate, candidate.samples(100_000, g))
+    top = 1.5 * min(candidate.face_levels().values())
+    xa = candidate.attack(2048, 40, g, top)
+    lo, up = candidate.lower.double(), candidate.upper.double()
+    assert ((xa >= lo) & (xa <= up)).all()
+    attacked, witness = tool.lowest_bad(candidate, torch.cat([xa, tool.pull_in(candidate, xa)]))
+    assert attacked < sampled
+    # the witness is a state where the candidate's own controller violates the condition
+    cond = candidate.p.condition_module(rho=math.inf)
+    with torch.no_grad():
+        y = cond(torch.tensor([witness], dtype=torch.float64))
+    assert float(violation(y, candidate.p.tolerance)[0]) > 0
+
+
+def test_pull_in_keeps_states_bad_at_lower_V(candidate):
+    tool = _tool()
+    g = torch.Generator().manual_seed(1)
+    xa = candidate.attack(1024, 30, g, 1.5 * min(candidate.face_levels().values()))
+    bad, V = candidate.bad(xa)
+    xp = tool.pull_in(candidate, xa, k=64)
+    assert 0 < len(xp) <= 64
+    bad_p, Vp = candidate.bad(xp)
+    assert bad_p.all()
+    lowest = torch.sort(V[bad]).values[: len(xp)]
+    assert float(Vp.min()) <= float(lowest.min()) + 1e-12

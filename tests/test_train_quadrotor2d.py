@@ -208,3 +208,68 @@ def test_spread_pgd_levels_find_violations_below_the_top_level():
         bad = (F > 0) | (e > 0)
         found[mode] = int((bad & (V0 < 0.6)).sum())
     assert found["spread"] > found["top"]
+
+
+def _run(tool, tmp_path, *args):
+    out = tmp_path / "m"
+    rc = tool.main(
+        ["--steps", "3", "--quiet", "--models", str(out), "--spec", str(tmp_path / "q.yaml"), *args]
+    )
+    assert rc == 0
+    return torch.load(out / "controller.pt"), torch.load(out / "lyapunov.pt")
+
+
+def test_init_with_frozen_lyapunov_keeps_the_pair_V_and_trains_the_controller(tmp_path):
+    """``--init SPEC --freeze-lyapunov`` starts from the spec's pair and leaves its V as it
+    is; without ``--freeze-lyapunov`` V moves (the check can fail)."""
+    tool = _tool()
+    f = REPO / "specs" / "quadrotor2d_M1.yaml"
+    p = problem_from_spec(load_spec(f).model)
+    ctrl, V = _run(tool, tmp_path, "--init", str(f), "--freeze-lyapunov", "--lr", "0.01")
+    assert torch.equal(V["R"], p.lyapunov.state_dict()["R"].float())
+    moved = [not torch.equal(ctrl[k], v.float()) for k, v in p.controller.state_dict().items()]
+    assert any(moved)
+    _, V2 = _run(tool, tmp_path, "--init", str(f), "--lr", "0.01")
+    assert not torch.equal(V2["R"], V["R"])
+    # --lyapunov-scale c starts from c V: the pair's level 1/c is the training level 1
+    _, V4 = _run(tool, tmp_path, "--init", str(f), "--freeze-lyapunov", "--lyapunov-scale", "4")
+    Q = p.lyapunov.Q().detach().float()
+    Q4 = V4["eps"] * torch.eye(6) + V4["R"].T @ V4["R"]
+    assert torch.allclose(Q4, 4 * Q, rtol=1e-5, atol=1e-7)
+
+
+def test_lyapunov_file_replaces_V(tmp_path):
+    tool = _tool()
+    from lyapverify import nets
+
+    P = torch.diag(torch.tensor([4.0, 4.0, 1.0, 0.2, 0.2, 0.3], dtype=torch.float64))
+    V = nets.QuadraticLyapunov.from_matrix(P.numpy(), [0.0] * 6, eps=1e-3)
+    torch.save({k: v.float() for k, v in V.state_dict().items()}, tmp_path / "V.pt")
+    _, got = _run(tool, tmp_path, "--lyapunov", str(tmp_path / "V.pt"), "--freeze-lyapunov")
+    Q = got["eps"] * torch.eye(6) + got["R"].T @ got["R"]
+    assert torch.allclose(Q.double(), P, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--freeze-lyapunov"], "--freeze-lyapunov: needs --init or --lyapunov"),
+        (["--init", "specs/pendulum_M1.yaml"], "expected a quadrotor2d pair with a quadratic V"),
+        (
+            ["--init", "specs/quadrotor2d_M1.yaml", "--hidden", "16"],
+            "controller.hidden must be [16]",
+        ),
+        (["--init", "nope.yaml"], "--init nope.yaml"),
+        (["--lyapunov", "README.md"], "--lyapunov README.md: not a quadratic V state dict"),
+        (["--lyapunov-scale", "0"], "--lyapunov-scale: expected a positive factor, got 0.0"),
+    ],
+)
+def test_bad_start_is_one_line_exit_2(tmp_path, capsys, monkeypatch, args, message):
+    monkeypatch.chdir(REPO)
+    tool = _tool()
+    with pytest.raises(SystemExit) as e:
+        tool.main([*args, "--models", str(tmp_path / "m")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1]
+    assert not (tmp_path / "m").exists()

@@ -3,6 +3,7 @@
 (M = 1, V = x^T P x, a plant with two controls that enter affinely: the 2D quadrotor).
 
     python tools/oracle_quadratic.py SPEC [SPEC ...] [--samples N] [--seed S] [--json OUT]
+                                     [--attack ROUNDS STARTS STEPS]
 
 For a state x the next state is affine in u: ``x+ = a(x) + B(x) u`` with ``a = f(x, 0)`` and
 ``B`` read off the plant's own ``step`` (checked affine on random controls). The best any
@@ -20,9 +21,13 @@ V(x) of an oracle-bad x, whatever the controller. The tool reports, per spec:
   quadrotor's x, z, theta; ``face_level`` of ``tools/train_quadrotor2d.py``);
 - the smallest V of an oracle-bad state among ``--samples`` states (uniform in X, 30 % of them
   in a band of 2 % of a face's width), an upper bound of the oracle level up to sampling;
-- the sampled volume of {V < level} for both, and at the spec's rho.
+- the smallest V of an oracle-bad state that a sign-gradient search finds (``--attack``,
+  :meth:`Oracle.attack`): the bad sets of trained V are thin, and sampling alone missed them
+  by 4 % of the level on the M = 1 candidate (docs/synthesis.md);
+- the sampled volume of {V < level} for each, and at the spec's rho.
 
-A sampled level is optimistic (samples may miss thin bad sets), the face levels are exact.
+The sampled and attacked levels are optimistic (a search may miss a thin bad set), the face
+levels are exact; each is an upper bound of what any controller could prove.
 """
 
 from __future__ import annotations
@@ -186,6 +191,43 @@ class Oracle:
             out[names[j]] = min(float(x) for x in lv)
         return out
 
+    def attack(
+        self,
+        k: int,
+        steps: int,
+        gen: torch.Generator,
+        top: float,
+        near: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``[k, n]`` states after sign-gradient ascent on ``min(L - V, q*/V - (1 - alpha))``
+        from uniform starts, a level L per start uniform in ``[0.3 top, top]`` (a search at one
+        level settles just below it); with ``near: [s, n]`` (bad states found before) half of
+        the starts are those states moved by up to 1 % of X's widths, at levels up to their
+        own V. The gradient holds u* fixed (the QP's envelope; the
+        motion of the x+ in X constraints is ignored), so it is a heuristic direction: every
+        state it returns is judged by the exact :meth:`bad`. States the polygon has no u for
+        are bad already and stay where they are."""
+        lo, up = self.lower.double(), self.upper.double()
+        x = lo + (up - lo) * torch.rand(k, lo.numel(), generator=gen, dtype=torch.float64)
+        level = top * (0.3 + 0.7 * torch.rand(k, generator=gen, dtype=torch.float64))
+        if near is not None and len(near):
+            h = k // 2
+            pick = torch.randint(0, len(near), (h,), generator=gen)
+            jitter = 0.02 * (torch.rand(h, lo.numel(), generator=gen, dtype=x.dtype) - 0.5)
+            x[:h] = torch.minimum(torch.maximum(near[pick] + jitter * (up - lo), lo), up)
+            level[:h] = self.V(near[pick]) * (0.9 + 0.1 * torch.rand(h, generator=gen))
+        for j in range(steps):
+            q, u = self.best_next_V(x)
+            live = torch.isfinite(q)
+            xr = x.clone().requires_grad_(True)
+            V = self.V(xr)
+            ratio = self.V(self.system.step(xr, u)) / V.clamp_min(1e-9)
+            obj = torch.minimum(level - V, ratio - (1.0 - self.p.alpha))
+            (grad,) = torch.autograd.grad(obj.sum(), xr)
+            size = (0.03 * (1 - j / steps) + 0.002) * (up - lo)
+            x = torch.minimum(torch.maximum(x + size * grad.sign() * live[:, None], lo), up)
+        return x
+
     def samples(self, k: int, gen: torch.Generator, face_share: float = 0.3) -> torch.Tensor:
         """``[k, n]``: uniform in X, a share of them within 2 % of one face's width."""
         lo, up = self.lower.double(), self.upper.double()
@@ -198,17 +240,64 @@ class Oracle:
         return x
 
 
-def report(oracle: Oracle, spec_path: Path, samples: int, seed: int, chunk: int = 100_000) -> dict:
+def lowest_bad(oracle: Oracle, x: torch.Tensor) -> tuple[float, list | None]:
+    """``(smallest V of an oracle-bad state of x: [B, n], that state)``; ``(inf, None)``."""
+    bad, V = oracle.bad(x)
+    if not bad.any():
+        return math.inf, None
+    i = int(torch.nonzero(bad)[torch.argmin(V[bad])])
+    return float(V[i]), x[i].tolist()
+
+
+def pull_in(oracle: Oracle, x: torch.Tensor, k: int = 256, scales: int = 41) -> torch.Tensor:
+    """The ``k`` lowest-V oracle-bad states of ``x: [B, n]`` moved towards x* along their ray
+    (``x* + t (x - x*)``, t on a grid in [0.8, 1]), each to the smallest t still bad: ``[k', n]``
+    bad states at lower V (a bad set that touches the ray's inner part is found there)."""
+    bad, V = oracle.bad(x)
+    xb = x[bad][torch.argsort(V[bad])[:k]]
+    if len(xb) == 0:
+        return xb
+    t = torch.linspace(0.8, 1.0, scales, dtype=xb.dtype)
+    ray = oracle.x_eq + t[:, None, None] * (xb - oracle.x_eq)[None]  # [S, k', n]
+    ray_bad, _ = oracle.bad(ray.reshape(-1, xb.shape[1]))
+    first = ray_bad.reshape(scales, -1).double().argmax(0)  # smallest bad t (t = 1 is bad)
+    return ray[first, torch.arange(len(xb))]
+
+
+def report(
+    oracle: Oracle,
+    spec_path: Path,
+    samples: int,
+    seed: int,
+    attack: tuple[int, int, int] = (8, 8192, 60),
+    chunk: int = 100_000,
+) -> dict:
+    """The oracle's levels for one spec; ``attack``: (rounds, starts, steps) of
+    :meth:`Oracle.attack`, each round at the lowest level found so far."""
     gen = torch.Generator().manual_seed(seed)
     sampled, witness = math.inf, None
     for k in range(0, samples, chunk):
-        x = oracle.samples(min(chunk, samples - k), gen)
-        bad, V = oracle.bad(x)
-        if bad.any() and float(V[bad].min()) < sampled:
-            i = int(torch.nonzero(bad)[torch.argmin(V[bad])])
-            sampled, witness = float(V[i]), x[i].tolist()
+        lv, w = lowest_bad(oracle, oracle.samples(min(chunk, samples - k), gen))
+        if lv < sampled:
+            sampled, witness = lv, w
     faces = oracle.face_levels()
     face = min(faces.values()) if faces else math.inf
+    attacked, attack_witness = math.inf, None
+    rounds, starts, steps = attack
+    found = None  # the lowest bad states so far: half of the next round's starts
+    for _ in range(rounds):
+        top = 1.5 * min(face, sampled, attacked)
+        if not math.isfinite(top):  # nothing bad yet: search up to the V of X's corners
+            top = float(oracle.V(torch.stack([oracle.lower, oracle.upper]).double()).max())
+        xa = oracle.attack(starts, steps, gen, top, near=found)
+        xp = pull_in(oracle, xa)
+        lv, w = lowest_bad(oracle, torch.cat([xa, xp]))
+        if lv < attacked:
+            attacked, attack_witness = lv, w
+        if len(xp):
+            found = xp if found is None else torch.cat([found, xp])
+            found = found[torch.argsort(oracle.V(found))[:256]]
+    level = min(face, sampled, attacked)
     gu = torch.Generator().manual_seed(seed + 1)
     lo, up = oracle.lower.double(), oracle.upper.double()
     xu = lo + (up - lo) * torch.rand(samples, lo.numel(), generator=gu, dtype=torch.float64)
@@ -226,9 +315,12 @@ def report(oracle: Oracle, spec_path: Path, samples: int, seed: int, chunk: int 
         "volume_below_faces": vol(face),
         "oracle_sampled_level": sampled,
         "oracle_witness": witness,
-        "oracle_level": min(face, sampled),
-        "volume_below_oracle": vol(min(face, sampled)),
+        "oracle_attack_level": attacked,
+        "oracle_attack_witness": attack_witness,
+        "oracle_level": level,
+        "volume_below_oracle": vol(level),
         "samples": samples,
+        "attack": {"rounds": rounds, "starts": starts, "steps": steps},
         "seed": seed,
     }
 
@@ -239,9 +331,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=1_000_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--attack",
+        type=int,
+        nargs=3,
+        default=[8, 8192, 60],
+        metavar=("ROUNDS", "STARTS", "STEPS"),
+        help="sign-gradient search for oracle-bad states (0 rounds: sampling only)",
+    )
     a = ap.parse_args(argv)
     if a.samples < 1:
         ap.error(f"--samples: expected a positive count, got {a.samples}")
+    if min(a.attack) < 0 or (a.attack[0] > 0 and min(a.attack[1:]) < 1):
+        ap.error(f"--attack: expected ROUNDS >= 0 and STARTS, STEPS >= 1, got {a.attack}")
     torch.set_num_threads(1)
     oracles = []
     for path in a.specs:  # every spec is checked before any sampling starts
@@ -251,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{path}: {e}")
     rows = []
     for path, oracle in zip(a.specs, oracles, strict=True):
-        r = report(oracle, path, a.samples, a.seed)
+        r = report(oracle, path, a.samples, a.seed, tuple(a.attack))
         rows.append(r)
         faces = ", ".join(f"{k} {v:.4f}" for k, v in r["face_levels"].items())
         at_rho = (
@@ -262,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{path}: {at_rho}; face levels {faces} "
             f"(volume below {r['volume_below_faces']:.2f}); sampled oracle level "
-            f"{r['oracle_sampled_level']:.4f}; no controller can prove this V above "
+            f"{r['oracle_sampled_level']:.4f}; attack level {r['oracle_attack_level']:.4f}; "
+            "no controller can prove this V above "
             f"{r['oracle_level']:.4f} "
             f"(volume below {r['volume_below_oracle']:.2f})",
             flush=True,

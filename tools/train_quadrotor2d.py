@@ -27,6 +27,10 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   holds up to level 1 and halves when it does not.
 - **local**: the linearisation at x* keeps a contraction rate 0.02
   (``relu(eig(C^-1 G C^-T))``, the ``train.local`` linear loss).
+- **other starts**: ``--init SPEC`` starts from a trained quadrotor pair instead (its
+  controller and V; ``--lyapunov FILE`` replaces V, ``--lyapunov-scale c`` starts from c V),
+  e.g. an M = 3 run from the certified M = 1 pair; ``--freeze-lyapunov`` trains the controller
+  alone for that V.
 - **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give a sampled
   clean level, capped by the face levels and lowered by the verifier's own attack
   (:meth:`Trainer.attacked_level`); the pair with the largest volume below min(clean level,
@@ -35,6 +39,7 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
 Seeded and single-threaded by default, so a run repeats exactly on the same machine.
 
 usage: python tools/train_quadrotor2d.py [--M 1] [--steps 8000] [--rho 0.8] [--seed 0]
+       [--init SPEC [--lyapunov-scale C] [--freeze-lyapunov]]
        then: lyapverify run specs/quadrotor2d_M1.yaml
 """
 
@@ -57,6 +62,9 @@ sys.path.insert(0, str(REPO))
 from lyapverify import nets  # noqa: E402
 from lyapverify.attack import find_counterexamples  # noqa: E402
 from lyapverify.certificate import closed_loop_step  # noqa: E402
+from lyapverify.errors import UserError  # noqa: E402
+from lyapverify.problem import problem_from_spec  # noqa: E402
+from lyapverify.spec import load_spec  # noqa: E402
 from lyapverify.synthesis.losses import linearised_excess, size_loss  # noqa: E402
 from lyapverify.synthesis.models import linearise  # noqa: E402
 from lyapverify.synthesis.runner import export_models  # noqa: E402
@@ -163,7 +171,9 @@ def face_level(Q: torch.Tensor, j: int, v: int, k: float, h: torch.Tensor) -> to
 class Trainer:
     """Controller, V, the PGD buffer and the training terms (shapes: ``x: [B, 6]``)."""
 
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: argparse.Namespace, init=None, lyapunov: dict | None = None):
+        """``init``: a problem whose controller and V start the run; ``lyapunov``: a quadratic
+        V's state dict that replaces V (see :func:`load_starts`)."""
         self.a = args
         self.M, self.sigma = args.M, SIGMA[args.M]
         self.g = torch.Generator().manual_seed(args.seed)
@@ -183,8 +193,19 @@ class Trainer:
             )
         self.V = nets.QuadraticLyapunov.from_matrix(P.numpy(), self.system.x_eq, eps=0.0)
         self.V.eps.fill_(1e-3 * float(torch.linalg.eigvalsh(P).min()))
+        if init is not None:  # a trained pair instead of the LQR reference
+            self.controller.load_state_dict(init.controller.state_dict())
+            self.V.load_state_dict(init.lyapunov.state_dict())
+        if lyapunov is not None:  # a given V (level 1 = the training level)
+            self.V.load_state_dict(lyapunov)
+        if args.lyapunov_scale != 1.0:  # V -> c V: the start's level 1/c becomes level 1
+            with torch.no_grad():
+                self.V.R.mul_(args.lyapunov_scale**0.5)
+                self.V.eps.mul_(args.lyapunov_scale)
         self.lyapunov, self.lower, self.upper = self.V, self.lo, self.up  # for export_models
-        self.params = [*self.controller.parameters(), self.V.R]
+        self.params = [*self.controller.parameters()]
+        if not args.freeze_lyapunov:
+            self.params.append(self.V.R)
         self.opt = torch.optim.Adam(self.params, lr=args.lr)
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, args.lr_decay_every, args.lr_decay)
         self.buffer = torch.zeros(0, 6)
@@ -398,11 +419,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--volume-weight", type=float, default=0.01, help="initial lambda")
     ap.add_argument("--stability-weight", type=float, default=10.0)
     ap.add_argument("--local-weight", type=float, default=100.0)
-    ap.add_argument("--face-weight", type=float, default=10.0, help="exact face exits (x, z, theta)")
-    ap.add_argument("--delta", type=float, default=0.2, help="training level 1 + delta")
     ap.add_argument(
-        "--face-delta", type=float, default=0.05, help="face levels held at 1 + this"
+        "--face-weight", type=float, default=10.0, help="exact face exits (x, z, theta)"
     )
+    ap.add_argument("--delta", type=float, default=0.2, help="training level 1 + delta")
+    ap.add_argument("--face-delta", type=float, default=0.05, help="face levels held at 1 + this")
     ap.add_argument(
         "--level",
         choices=("sampled", "exact"),
@@ -424,11 +445,67 @@ def parser() -> argparse.ArgumentParser:
         help="share of the selection attack's starts on X's faces (as the verifier's)",
     )
     ap.add_argument("--alpha-train", type=float, default=0.01)
+    ap.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="verify spec of a quadrotor pair (same --hidden) to start from instead of the LQR pair",
+    )
+    ap.add_argument(
+        "--lyapunov",
+        type=Path,
+        default=None,
+        help="lyapunov.pt of a quadratic V (level 1 = the training level) to start from",
+    )
+    ap.add_argument(
+        "--lyapunov-scale",
+        type=float,
+        default=1.0,
+        help="multiply the starting V by this (its level 1/c becomes the training level 1)",
+    )
+    ap.add_argument(
+        "--freeze-lyapunov",
+        action="store_true",
+        help="train the controller only, for the V of --init or --lyapunov",
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--models", type=Path, default=None, help="default models/quadrotor2d_M<M>")
     ap.add_argument("--spec", type=Path, default=None, help="default specs/quadrotor2d_M<M>.yaml")
     ap.add_argument("--quiet", action="store_true")
     return ap
+
+
+def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
+    """``(problem of --init or None, state dict of --lyapunov or None)``, checked against the
+    trainer's shapes; a bad file is one ``ap.error`` line (exit 2) before any work."""
+    if not a.lyapunov_scale > 0:
+        ap.error(f"--lyapunov-scale: expected a positive factor, got {a.lyapunov_scale}")
+    if a.freeze_lyapunov and a.init is None and a.lyapunov is None:
+        ap.error("--freeze-lyapunov: needs --init or --lyapunov (the V to keep)")
+    init = sd = None
+    path = a.init
+    if path is not None:
+        try:
+            p = problem_from_spec(load_spec(path).model)
+        except (UserError, OSError, ValueError) as e:
+            ap.error(f"--init {path}: {e}")
+        if p.system.name != "quadrotor2d" or not isinstance(p.lyapunov, nets.QuadraticLyapunov):
+            ap.error(f"--init {path}: expected a quadrotor2d pair with a quadratic V")
+        first = p.controller.net.layers[0].weight.shape[0]
+        if len(p.controller.net.layers) != 3 or first != a.hidden:
+            ap.error(f"--init {path}: controller.hidden must be [{a.hidden}] (--hidden)")
+        init = p
+    path = a.lyapunov
+    if path is not None:
+        try:
+            sd = torch.load(path, map_location="cpu", weights_only=True)
+            ok = isinstance(sd, dict) and tuple(sd["R"].shape)[1:] == (6,)
+        except Exception as e:  # torch.load raises many kinds for a file that is not its own
+            ap.error(f"--lyapunov {path}: not a quadratic V state dict ({type(e).__name__})")
+        if not ok or "eps" not in sd:
+            ap.error(f"--lyapunov {path}: expected a state dict with R: [r, 6] and eps")
+        sd = {k: v.float() for k, v in sd.items()}
+    return init, sd
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -440,8 +517,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--clip: unknown state {bad[0]!r}; expected one of {', '.join(names)}")
     if not 0.0 <= a.attack_face_starts <= 1.0:
         ap.error(f"--attack-face-starts: expected a share in [0, 1], got {a.attack_face_starts}")
+    init, lyapunov = load_starts(ap, a)
     torch.set_num_threads(a.threads)
-    trainer = Trainer(a)
+    trainer = Trainer(a, init, lyapunov)
     best = trainer.train()
     out = a.models or REPO / "models" / f"quadrotor2d_M{a.M}"
     trainer.controller.load_state_dict(best.pop("controller"))
