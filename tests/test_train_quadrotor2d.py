@@ -85,7 +85,7 @@ def test_trained_quadrotor_spec_has_no_counterexample_in_its_sublevel_set(spec_f
         pytest.skip("spec not shipped")
     spec = load_spec(spec_file).model
     p = problem_from_spec(spec)
-    x = _sublevel_points(p, 50_000, seed=7)
+    x = _sublevel_points(p, 200_000, seed=7)  # the M = 3 ellipsoid is 86 % outside X
     assert len(x) > 10_000
     assert not bool(recheck_by_simulation(p, x).confirmed.any())
     # above the sampled clean level of training, PGD falsifies (the check can fail)
