@@ -491,6 +491,10 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
             ap.error(f"--init {path}: {e}")
         if p.system.name != "quadrotor2d" or not isinstance(p.lyapunov, nets.QuadraticLyapunov):
             ap.error(f"--init {path}: expected a quadrotor2d pair with a quadratic V")
+        default = system_class("quadrotor2d")({}).params
+        changed = sorted(k for k, v in p.system.params.items() if default.get(k) != v)
+        if changed:  # the trainer's plant is the default one
+            ap.error(f"--init {path}: system.params.{changed[0]} differs from the trained plant's")
         first = p.controller.net.layers[0].weight.shape[0]
         if len(p.controller.net.layers) != 3 or first != a.hidden:
             ap.error(f"--init {path}: controller.hidden must be [{a.hidden}] (--hidden)")
