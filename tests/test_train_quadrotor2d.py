@@ -262,20 +262,17 @@ def test_lyapunov_file_replaces_V(tmp_path):
         (["--init", "nope.yaml"], "--init nope.yaml"),
         (["--lyapunov", "README.md"], "--lyapunov README.md: not a quadratic V state dict"),
         (["--lyapunov-scale", "0"], "--lyapunov-scale: expected a positive factor, got 0.0"),
-        (["--init", "heavy.yaml"], "system.params.m differs from the trained plant's"),
+        (["--init", "{tmp}/heavy.yaml"], "system.params.m differs from the trained plant's"),
     ],
 )
 def test_bad_start_is_one_line_exit_2(tmp_path, capsys, monkeypatch, args, message):
     monkeypatch.chdir(REPO)
     tool = _tool()
-    if args[-1] == "heavy.yaml":  # a quadrotor pair on a plant the trainer does not train
-        text = (REPO / "specs" / "quadrotor2d_M1.yaml").read_text()
-        text = text.replace(
-            "system: {name: quadrotor2d}", "system: {name: quadrotor2d, params: {m: 1.0}}"
-        )
-        text = text.replace("../models/", str(REPO / "models") + "/")
-        (tmp_path / "heavy.yaml").write_text(text)
-        args = [*args[:-1], str(tmp_path / "heavy.yaml")]
+    # {tmp}/heavy.yaml: the shipped M = 1 pair on a plant the trainer does not train
+    text = (REPO / "specs" / "quadrotor2d_M1.yaml").read_text()
+    text = text.replace("{name: quadrotor2d}", "{name: quadrotor2d, params: {m: 1.0}}")
+    (tmp_path / "heavy.yaml").write_text(text.replace("../models/", f"{REPO / 'models'}/"))
+    args = [arg.format(tmp=tmp_path) for arg in args]
     with pytest.raises(SystemExit) as e:
         tool.main([*args, "--models", str(tmp_path / "m")])
     assert e.value.code == 2

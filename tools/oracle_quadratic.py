@@ -203,10 +203,10 @@ class Oracle:
         from uniform starts, a level L per start uniform in ``[0.3 top, top]`` (a search at one
         level settles just below it); with ``near: [s, n]`` (bad states found before) half of
         the starts are those states moved by up to 1 % of X's widths, at levels up to their
-        own V. The gradient holds u* fixed (the QP's envelope; the
-        motion of the x+ in X constraints is ignored), so it is a heuristic direction: every
-        state it returns is judged by the exact :meth:`bad`. States the polygon has no u for
-        are bad already and stay where they are."""
+        own V. The gradient holds u* fixed (the QP's envelope; the motion of the x+ in X
+        constraints is ignored), so it is a heuristic direction: every state it returns is
+        judged by the exact :meth:`bad`. States the polygon has no u for are bad already and
+        stay where they are."""
         lo, up = self.lower.double(), self.upper.double()
         x = lo + (up - lo) * torch.rand(k, lo.numel(), generator=gen, dtype=torch.float64)
         level = top * (0.3 + 0.7 * torch.rand(k, generator=gen, dtype=torch.float64))
