@@ -601,6 +601,10 @@ class BaBState:
         self.set_aside: list[tuple[Boxes, torch.Tensor]] = []
         self.counterexamples: list[dict[str, Any]] = []
         self.region_volume = 0.0
+        # running sum of the leaves' volumes (None: recompute); add_leaves keeps it, every
+        # other change to self.leaves sets it to None. Summing 5 M leaves costs about 1.5 s,
+        # which the progress bar used to pay on every iteration.
+        self._leaf_volume: float | None = 0.0
         self.stats: dict[str, Any] = {
             "domains": 0,
             "crown_domains": 0,
@@ -660,17 +664,29 @@ class BaBState:
         del self.counterexamples[int(cap) :]
 
     def proven_volume(self) -> float:
-        return sum(b.volume() for parts in self.leaves.values() for b in parts)
+        if self._leaf_volume is None:
+            self._leaf_volume = sum(b.volume() for parts in self.leaves.values() for b in parts)
+        return self._leaf_volume
 
     def leaf_count(self) -> int:
         return sum(len(b) for parts in self.leaves.values() for b in parts)
 
     def add_leaves(self, dtype: torch.dtype, boxes: Boxes) -> None:
-        if len(boxes) > 0:
-            self.leaves[dtype].append(boxes.strip())
-            # keep the list short
-            if len(self.leaves[dtype]) > 64:
-                self.leaves[dtype] = [Boxes.cat(self.leaves[dtype])]
+        """Append proven ``boxes``; the chunk list is merged like a binary counter.
+
+        Chunk sizes strictly decrease along the list, so it holds at most about
+        log2(leaves) chunks and each leaf is copied about log2(leaves) times in all (merging
+        everything every 64 iterations copied a 5 M-leaf tree, 2.8 GB at M = 3, each time).
+        """
+        if len(boxes) == 0:
+            return
+        if self._leaf_volume is not None:
+            self._leaf_volume += boxes.volume()
+        parts = self.leaves[dtype]
+        parts.append(boxes.strip())
+        while len(parts) >= 2 and len(parts[-2]) <= len(parts[-1]):
+            last = parts.pop()
+            parts[-1] = Boxes.cat([parts[-1], last])
 
     # -- level changes ------------------------------------------------------------------
     def reactivate(self, rho: float, rho_graph: float, tol: float, config: BaBConfig) -> int:
@@ -705,6 +721,7 @@ class BaBState:
                 dec, lvl, _, _ = margins(allb.lb, allb.scale, rho_graph - rho, tol, tau)
                 ok = (dec >= 0) | (lvl >= 0)
                 self.leaves[dtype] = [allb.select(ok)] if bool(ok.any()) else []
+                self._leaf_volume = None
                 back = allb.select(~ok)
                 moved += len(back)
                 self.queues[dtype].push(back)
@@ -751,6 +768,7 @@ class BaBState:
         for name, parts in d["leaves"].items():
             dt = getattr(torch, name)
             st.leaves[dt] = [Boxes.from_state(b, dt, device) for b in parts]
+        st._leaf_volume = None
         st.set_aside = [
             (Boxes.from_state(b, torch.float64, device), f.to(device))
             for b, f in d.get("set_aside", [])

@@ -312,6 +312,29 @@ def test_one_tree_serves_several_levels(lqr_graph):
     assert r3.status == "verified" and st.stats["domains"] == d2
 
 
+def _summed_leaf_volume(state: BaBState) -> float:
+    return sum(b.volume() for parts in state.leaves.values() for b in parts)
+
+
+def test_running_leaf_volume_and_chunk_count_follow_the_tree(lqr_graph):
+    bab = BranchAndBound(lqr_graph, fast_config())
+    r1, st = bab.run(12.0, progress=False)
+    assert math.isclose(r1.proven_volume, _summed_leaf_volume(st), rel_tol=1e-12)
+    for parts in st.leaves.values():  # binary-counter merging: strictly decreasing sizes
+        sizes = [len(b) for b in parts]
+        assert all(a > b for a, b in zip(sizes[:-1], sizes[1:], strict=True)), sizes
+        assert len(sizes) <= max(1, math.ceil(math.log2(max(sum(sizes), 2)))) + 1
+    # a higher level re-opens leaves (reactivate), a checkpoint round trip rebuilds the lists
+    bab.run(14.0, st, progress=False)
+    assert math.isclose(st.proven_volume(), _summed_leaf_volume(st), rel_tol=1e-12)
+    back = BaBState.from_state_dict(st.state_dict(), "cpu")
+    assert math.isclose(back.proven_volume(), _summed_leaf_volume(back), rel_tol=1e-12)
+    assert math.isclose(back.proven_volume(), st.proven_volume(), rel_tol=1e-12)
+    # every leaf is kept: the merged chunks still tile what was proven
+    assert back.leaf_count() == st.leaf_count()
+    assert math.isclose(st.proven_volume() + st.undecided_volume(), st.region_volume, rel_tol=1e-9)
+
+
 def test_condition_graph_is_what_onnxruntime_runs(lqr_graph):
     chk = lqr_graph.check
     assert chk["passed"] and chk["engine_max_scaled_err"] < 1e-4
@@ -520,3 +543,21 @@ def test_bad_alpha_setting_is_one_line_exit_2(tmp_path, capsys, extra, field):
     assert main(["run", str(spec), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and field in err[0] and "bad.yaml" in err[0]
+
+
+def test_leaf_bookkeeping_benchmark_runs_and_refuses_bad_counts(capsys):
+    import importlib.util
+
+    from conftest import REPO
+
+    path = REPO / "tools" / "bench_bab_leaves.py"
+    spec = importlib.util.spec_from_file_location("bench_bab_leaves", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--leaves", "3000", "--per-iteration", "50", "--iterations", "70"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("6500 leaves") and "baseline / shipped" in out  # 3000 + 70 * 50
+    with pytest.raises(SystemExit) as e:
+        mod.main(["--iterations", "0"])
+    assert e.value.code == 2
+    assert "--iterations: expected a positive integer" in capsys.readouterr().err
