@@ -2,14 +2,15 @@
 # Written by `python tools/train_quadrotor2d.py --M 2 --steps 6000 --init specs/quadrotor2d_M1.yaml --lyapunov-scale 0.7436893203883496`
 # (seed 0, 6000 steps, 423 s; stop 18, with --models/--spec pointed at a scratch dir, then copied):
 # warm-started from the certified M = 1 pair, its V scaled by 0.744, as the M = 3 pair.
-# Verified at rho 0.84 with the exact-V bounds (docs/synthesis.md, 2D quadrotor; 1781 s, 10.1 M
-# domains, one fresh run, 2 jobs on the 2 cores): 58.91 of 2714. The stop-12 pair: 55.50 at 0.82.
+# Verified at rho 0.88 with the exact-V bounds (docs/synthesis.md, 2D quadrotor; 2459 s, 14.3 M
+# domains, one fresh run, 2 jobs on the 2 cores): 65.79 of 2714 (at 0.84: 58.91, 1781 s, 10.1 M).
+# The stop-12 pair: 55.50 at 0.82.
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../models/quadrotor2d_M2/controller.pt, hidden: [8], activation: leaky_relu}
 lyapunov: {type: quadratic, state_dict: ../models/quadrotor2d_M2/lyapunov.pt}
 condition: {M: 2, sigma: [0.4, 1.6], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
-rho: 0.84
+rho: 0.88
 verifier: {method: crown, timeout: 7200}
 roa: {samples: 1000000, trials: 10}
 seed: 0
