@@ -1,7 +1,7 @@
 # 2D quadrotor, trained pair (M = 2): controller one hidden layer of 8 (LeakyReLU), V = x^T P x.
-# Written by `python tools/train_quadrotor2d.py --M 2 --steps 6000 --init specs/quadrotor2d_M1.yaml --lyapunov-scale 0.7436893203883496`
+# Written by `python tools/train_quadrotor2d.py --M 2 --steps 6000 --init specs/candidates/quadrotor2d_M1_base.yaml --lyapunov-scale 0.7436893203883496`
 # (seed 0, 6000 steps, 423 s; stop 18, with --models/--spec pointed at a scratch dir, then copied):
-# warm-started from the certified M = 1 pair, its V scaled by 0.744, as the M = 3 pair.
+# warm-started from the base M = 1 pair (specs/candidates/quadrotor2d_M1_base.yaml, 69.15 at 0.745), its V scaled by 0.744, as the M = 3 pair.
 # Verified at rho 0.88 with the exact-V bounds (docs/synthesis.md, 2D quadrotor; 2459 s, 14.3 M
 # domains, one fresh run, 2 jobs on the 2 cores): 65.79 of 2714 (at 0.84: 58.91, 1781 s, 10.1 M).
 # The stop-12 pair: 55.50 at 0.82.

@@ -47,6 +47,17 @@ def test_a_matching_report_stands_in_for_the_row(report, tmp_path):
     assert t3.report_row(_spec_copy(tmp_path), t3.read_reports([report])) is not None
 
 
+def test_a_batch_report_says_how_many_workers_its_wall_time_is_over(report, tmp_path):
+    rep = json.loads(report.read_text())
+    assert t3.report_row(SPEC, t3.read_reports([report]))["workers"] == 1
+    split = tmp_path / "split.json"
+    bab = {**rep["bab"], "distributed": {"workers": 2, "tasks": 9, "lost_tasks": 0}}
+    split.write_text(json.dumps({**rep, "bab": bab}))
+    row = {"system": "path_tracking", "M": 1, **t3.report_row(SPEC, t3.read_reports([split]))}
+    assert row["workers"] == 2
+    assert "2 workers" in t3._line(row) and "(2 workers)" in t3.table([row])
+
+
 def test_a_report_of_another_level_or_status_does_not(report, tmp_path):
     rep = json.loads(report.read_text())
     lower = _spec_copy(tmp_path, rho=0.99 * float(rep["rho"]))

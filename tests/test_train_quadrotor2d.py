@@ -19,6 +19,8 @@ from lyapverify.systems import system_class
 TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
 # trained pairs whose proof did not finish yet (docs/synthesis.md): the same sampled checks
 TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
+# the stop-15 M = 1 pair, the start of the shipped ones (verified, docs/reports/candidates/)
+TRAINED += [REPO / "specs" / "candidates" / "quadrotor2d_M1_base.yaml"]
 
 
 def _tool():

@@ -116,6 +116,8 @@ def report_row(spec: Path, saved: list[tuple[Path, dict]]) -> dict | None:
             "from_report": str(path),
             # a resumed run's times are its own, not the earlier runs' of the same tree
             "resumed": bool(rep.get("resumed")),
+            # `lyapverify batch --split`: verify_s is wall time over this many workers
+            "workers": int(((rep.get("bab") or {}).get("distributed") or {}).get("workers", 1)),
         }
     return None
 
@@ -220,6 +222,7 @@ def _line(r: dict) -> str:
         f"verify {fmt(r.get('verify_s'))} s"
         + (f" (from report {r['from_report']})" if r.get("from_report") else "")
         + (" (a resumed run: its own time only)" if r.get("resumed") else "")
+        + (f" (wall time, {r['workers']} workers)" if r.get("workers", 1) > 1 else "")
     )
 
 
@@ -237,7 +240,9 @@ def table(rows: list[dict]) -> str:
                 f"{fmt(r.get('volume'))} +- {fmt(r.get('std'), 2)}",
                 f"{fmt(r.get('paper_volume'))} +- {fmt(r.get('paper_std'))}",
                 fmt(ONE_STEP.get(r["system"])) if r["M"] == 1 else "",
-                fmt(r.get("verify_s")) + (" (resumed run)" if r.get("resumed") else ""),
+                fmt(r.get("verify_s"))
+                + (" (resumed run)" if r.get("resumed") else "")
+                + (f" ({r['workers']} workers)" if r.get("workers", 1) > 1 else ""),
                 fmt(r.get("paper_verify_s")),
                 f"{fmt(ts.get('volume_mean'))} +- {fmt(ts.get('volume_std'))} ({ts.get('seeds')})"
                 if ts and "volume_mean" in ts
