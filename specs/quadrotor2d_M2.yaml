@@ -4,7 +4,7 @@
 # warm-started from the base M = 1 pair (specs/candidates/quadrotor2d_M1_base.yaml, 69.15 at 0.745), its V scaled by 0.744, as the M = 3 pair.
 # Verified at rho 0.88 with the exact-V bounds (docs/synthesis.md, 2D quadrotor; 2459 s, 14.3 M
 # domains, one fresh run, 2 jobs on the 2 cores): 65.79 of 2714 (at 0.84: 58.91, 1781 s, 10.1 M).
-# The stop-12 pair: 55.50 at 0.82.
+# At 0.91: falsified (stop 19), a decrease failure at V = 0.909. The stop-12 pair: 55.50 at 0.82.
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../models/quadrotor2d_M2/controller.pt, hidden: [8], activation: leaky_relu}
