@@ -4,8 +4,8 @@
 # names the start `specs/quadrotor2d_M1.yaml`, which held that base pair until stop 19): the M = 3 pair's
 # warm start with the same budget at M = 1. Verified at rho 0.925 with the exact-V bounds
 # (docs/synthesis.md, 2D quadrotor; stop 19: `lyapverify batch <this spec> --workers 2 --split always`,
-# 643 s on the 2 cores, 7.96 M domains): 70.94 of 2714 (at 0.89: 64.85, 549 s). At 0.95: falsified, a
-# decrease failure at V = 0.946. The base pair: 69.15 at 0.745.
+# 643 s on the 2 cores, 7.96 M domains): 70.94 of 2714 (at 0.89: 64.85, 549 s). At 0.935 and 0.95:
+# falsified, decrease failures at V = 0.934 and 0.946. The base pair: 69.15 at 0.745.
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../models/quadrotor2d_M1/controller.pt, hidden: [8], activation: leaky_relu}
