@@ -128,6 +128,12 @@ class BaBConfig:
     # exact-V bounds when V is quadratic (bounds/quadratic.py): auto (with the conditional
     # rows over box ∩ {V <= rho}) | bounds (without them) | off
     quadratic: str = "auto"
+    # where those bounds take the closed-loop states' linear bounds from: graph (the condition
+    # graph's own CROWN pass; float32 passes under the float32 rule, with a float64 states pass
+    # for the boxes that rule leaves near) | float64 (the graph's float64 passes only) | states
+    # (a float64 states-graph pass, every box) | auto (float64 for a linear controller, else
+    # graph: see quadratic_lines)
+    quadratic_lines: str = "auto"
     # selective alpha-CROWN (method crown only): the boxes CROWN leaves open whose decrease
     # side is within alpha_gap (relative, see decrease_gap) of proven are re-bounded by
     # alpha-CROWN with alpha_iterations Adam steps (0: off)
@@ -777,6 +783,18 @@ class BaBState:
         return st
 
 
+def quadratic_lines(setting: str, controller: Any) -> str:
+    """``verifier.quadratic_lines`` resolved: ``auto`` is ``float64`` for a linear controller
+    (its states graph's CROWN pass is cheap next to the exact-V arithmetic, which the float32
+    boxes' float64 retries would repeat) and ``graph`` otherwise (the states graph's pass of a
+    neural controller is most of the exact-V cost)."""
+    if setting != "auto":
+        return setting
+    from lyapverify.nets import LinearController
+
+    return "float64" if isinstance(controller, LinearController) else "graph"
+
+
 def _tau(dtype: torch.dtype, config: BaBConfig) -> float:
     return float(config.fp64_margin if dtype == torch.float64 else config.fp32_margin)
 
@@ -814,6 +832,7 @@ class BranchAndBound:
         self.quad = None
         if self.config.quadratic in ("auto", "bounds") and self.config.method != "ibp":
             self.quad = graph.quadratic(self.config.method)
+        self.lines = quadratic_lines(self.config.quadratic_lines, self.problem.controller)
 
     # -- one level ----------------------------------------------------------------------
     def run(
@@ -974,7 +993,14 @@ class BranchAndBound:
         boxes.scale = torch.where(take, S_new, boxes.scale)
 
     def _quadratic_pass(
-        self, state: BaBState, boxes: Boxes, idx: torch.Tensor, dtype, rho: float
+        self,
+        state: BaBState,
+        boxes: Boxes,
+        idx: torch.Tensor,
+        dtype,
+        rho: float,
+        offset: float,
+        main: Any = None,
     ) -> None:
         """Raise ``lb`` of the decrease row and the level row of ``boxes[idx]`` (in place) by
         the exact-V bounds (:mod:`lyapverify.bounds.quadratic`, float64).
@@ -988,26 +1014,120 @@ class BranchAndBound:
         above the level (on the quadrotor LQR pair at M = 2 that turned a 2.6 M-domain proof
         into one unknown after 4.9 M domains).
 
-        Their float rule is float64's: the stored scale is ``S * fp64_margin / tau(dtype)`` so
-        that :func:`margins` subtracts ``fp64_margin * S``. A bound replaces the row's when it
-        proves more under the two rules (``lb - tau * scale``), not merely when it is larger.
+        The closed-loop states' linear bounds (step 1 there) come from the float64 states
+        graph (``stats["quadratic_float64"]`` counts those boxes), or, with
+        ``quadratic_lines: graph`` and ``main`` (the condition graph's CROWN result on
+        ``boxes``: ``lA``, ``lbias``, ``magnitude``), from that pass's margin rows, which saves
+        the states graph's CROWN pass (most of this pass's cost on a neural controller). A
+        float64 ``main`` is used as it is (``quadratic_lines: float64`` uses only those). A
+        float32 one makes bounds that are only float32-exact: they are judged by the float32
+        rule; the boxes that rule cannot pass (``-F`` at the centre, inside the level set,
+        is below ``tau max(1 + max_box V, magnitude)``, a lower bound of the rule's margin) go to the
+        float64 states graph at once, and those it leaves near (held before the margin) are
+        bounded again there, at the conditional rows' multipliers found in the first pass.
+
+        With float64 linear bounds the float rule is float64's: the stored scale is
+        ``S * fp64_margin / tau(dtype)`` so that :func:`margins` subtracts
+        ``fp64_margin * S``. The level row's bound never reads the linear bounds, so it always
+        takes float64's rule. A bound replaces the row's when it proves more under the two
+        rules (``lb - tau * scale``), not merely when it is larger.
         """
-        t0 = time.perf_counter()
         cond = self.config.quadratic == "auto" and math.isfinite(rho)
-        q = self.quad.bound(boxes.lo[idx], boxes.up[idx], rho=rho if cond else None)
+        at = rho if cond else None
+        k = self.graph.level_index
         state.stats["quadratic_domains"] = state.stats.get("quadratic_domains", 0) + len(idx)
+        use = self.lines == "graph" or (self.lines == "float64" and dtype == torch.float64)
+        if not (use and main is not None and main.lA is not None):
+            self._float64_states(state, boxes, idx, dtype, at, rho)
+            return
+        if dtype != torch.float64:
+            # boxes whose -F cannot pass the float32 rule go to the float64 states graph at
+            # once: with the centre c in the level set, every bound of -F (plain or
+            # conditional) is <= -F(c), and the scale is >= 1 + max_box V and >= the
+            # magnitude of the pass the lines come from
+            t0 = time.perf_counter()
+            lo, up = boxes.lo[idx], boxes.up[idx]
+            with torch.no_grad():
+                yc = self.graph.graph(dtype).forward(0.5 * (lo + up)).double()
+            inside = yc[:, -1] + (self.graph.rho_graph - rho) <= 0
+            floor = 1.0 + self.quad.V_upper(lo, up)
+            if main.magnitude is not None:  # (the lines' scale is >= the pass's magnitude)
+                floor = torch.maximum(floor, main.magnitude[idx].double())
+            floor = _tau(dtype, self.config) * floor
+            short = inside & (yc[:, 0] + self.tol < floor)
+            self._bound_s += time.perf_counter() - t0
+            if bool(short.any()):
+                self._float64_states(state, boxes, idx[short], dtype, at, rho)
+                idx = idx[~short]  # (main's rows are boxes' rows: idx still indexes both)
+                if len(idx) == 0:
+                    return
+        t0 = time.perf_counter()
+        mag = None if main.magnitude is None else main.magnitude[idx]
+        lines = self.quad.lines_from_margins(main.lA[idx, 1:k], main.lbias[idx, 1:k], mag)
+        q = self.quad.bound(boxes.lo[idx], boxes.up[idx], rho=at, lines=lines)
         self._bound_s += time.perf_counter() - t0
+        exact = dtype == torch.float64
+        self._take_quadratic(state, boxes, idx, q, dtype, rho, exact)
+        if exact:
+            return
+        # near: the decrease side holds by the raw bounds (the float32 rule may have kept
+        # them out of the rows, whose rule-adjusted value they did not raise)
+        rows = torch.nan_to_num(boxes.lb[idx, :k].double(), nan=-math.inf)
+        rows[:, 0] = torch.maximum(rows[:, 0], torch.nan_to_num(q.neg_F_lb, nan=-math.inf))
+        if q.cond_lb is not None:
+            rows = torch.maximum(rows, torch.nan_to_num(q.cond_lb, nan=-math.inf))
+        holds = (rows + self.tol).min(dim=1).values >= 0
+        proven, _, _ = self._decide(boxes.select(idx), dtype, offset)
+        again = holds & ~proven
+        if bool(again.any()):
+            # at the multipliers the float32 pass found (the search would find about the same)
+            lam = None if q.cond_lambda is None else q.cond_lambda[again]
+            self._float64_states(state, boxes, idx[again], dtype, at, rho, lam)
+
+    def _float64_states(
+        self,
+        state: BaBState,
+        boxes: Boxes,
+        idx: torch.Tensor,
+        dtype,
+        at: float | None,
+        rho: float,
+        lambdas: torch.Tensor | None = None,
+    ) -> None:
+        """The exact-V bounds of ``boxes[idx]`` on the float64 states graph (float64's rule),
+        the conditional rows at level ``at`` (None: none), searched or at ``lambdas``."""
+        t0 = time.perf_counter()
+        q = self.quad.bound(boxes.lo[idx], boxes.up[idx], rho=at, lambdas=lambdas)
+        self._bound_s += time.perf_counter() - t0
+        state.stats["quadratic_float64"] = state.stats.get("quadratic_float64", 0) + len(idx)
+        self._take_quadratic(state, boxes, idx, q, dtype, rho, True)
+
+    def _take_quadratic(
+        self,
+        state: BaBState,
+        boxes: Boxes,
+        idx: torch.Tensor,
+        q: Any,
+        dtype,
+        rho: float,
+        exact: bool,
+    ) -> None:
+        """Write the exact-V bounds ``q`` of ``boxes[idx]`` into their rows where they prove
+        more (see :meth:`_quadratic_pass`); ``exact``: ``q`` was built on float64 linear bounds
+        (float64's rule), else on float32 ones (the float32 rule)."""
         tau = _tau(dtype, self.config)
-        ratio = float(self.config.fp64_margin) / max(tau, 1e-300)
+        ratio64 = float(self.config.fp64_margin) / max(tau, 1e-300)
+        ratio = ratio64 if exact else 1.0
         k = self.graph.level_index
 
-        def improve(rows, new: torch.Tensor, S: torch.Tensor, closing: bool = False):
-            """Take ``new`` (scale ``S``, float64's rule) where it proves more than the
-            row's bound held, i.e. where ``new - fp64_margin S > lb - tau scale`` (a larger
-            lb with a much larger rounding scale can prove less). ``closing`` (rows ``[T, k]``):
-            only in boxes whose decrease side it then proves outright."""
+        def improve(rows, new: torch.Tensor, S: torch.Tensor, r: float, closing: bool = False):
+            """Take ``new`` (scale ``S``, stored as ``r S`` so that the rule subtracts
+            ``tau r S``) where it proves more than the row's bound held, i.e. where
+            ``new - tau r S > lb - tau scale`` (a larger lb with a much larger rounding scale
+            can prove less). ``closing`` (rows ``[T, k]``): only in boxes whose decrease side
+            it then proves outright."""
             new, _ = _outward(new, new, boxes.lb.dtype)  # a float32 lb rounds down
-            S = S.to(boxes.scale.dtype) * ratio
+            S = S.to(boxes.scale.dtype) * r
             old, old_S = boxes.lb[idx, rows], boxes.scale[idx, rows]
             eff_new = new.double() - tau * S.double()
             eff_old = old.double() - tau * old_S.double()
@@ -1019,12 +1139,13 @@ class BranchAndBound:
             boxes.scale[idx, rows] = torch.where(take, S, old_S)
             return take
 
-        improve(0, q.neg_F_lb, q.scale)
-        improve(k, q.V_lb - self.graph.rho_graph, q.scale + abs(self.graph.rho_graph))
+        improve(0, q.neg_F_lb, q.scale, ratio)
+        rg = self.graph.rho_graph
+        improve(k, q.V_lb - rg, q.scale + abs(rg), ratio64)
         if q.cond_lb is not None:
             # the conditional rows close boxes but do not steer the split of the others
             # (their bounds hold only inside the level set; the split score reads lb)
-            if bool(improve(slice(0, k), q.cond_lb, q.cond_scale, closing=True).any()):
+            if bool(improve(slice(0, k), q.cond_lb, q.cond_scale, ratio, closing=True).any()):
                 prev = state.stats.get("conditional_rho")
                 state.stats["conditional_rho"] = rho if prev is None else min(float(prev), rho)
 
@@ -1102,7 +1223,9 @@ class BranchAndBound:
                 sub.inter = r2.intermediate if cfg.parent_bounds else None
                 p2, n2, _ = self._decide(sub, dtype, offset)
                 if self.quad is not None and bool((~p2).any()):
-                    self._quadratic_pass(state, sub, (~p2).nonzero().reshape(-1), dtype, rho)
+                    self._quadratic_pass(
+                        state, sub, (~p2).nonzero().reshape(-1), dtype, rho, offset, r2
+                    )
                     p2, n2, _ = self._decide(sub, dtype, offset)
                 if cfg.alpha_gap > 0 and cfg.method == "crown":
                     gap = decrease_gap(sub.lb, sub.scale, self.tol)

@@ -163,8 +163,8 @@ def spec_hash(spec: Any) -> str:
     data.pop("roa", None)
     data.pop("rho", None)
     ver = dict(data.get("verifier") or {})
-    # alpha_gap / alpha_iterations choose which sound bounds close a box, not what a proven
-    # box means: a tree grown without them goes on with them (and the other way round)
+    # alpha_gap / alpha_iterations / quadratic_lines choose which sound bounds close a box,
+    # not what a proven box means: a tree grown without them goes on with them (and back)
     for k in (
         "timeout",
         "checkpoint_interval",
@@ -172,6 +172,7 @@ def spec_hash(spec: Any) -> str:
         "sample_check",
         "alpha_gap",
         "alpha_iterations",
+        "quadratic_lines",
     ):
         ver.pop(k, None)
     data["verifier"] = ver
@@ -445,6 +446,7 @@ def _verify_problem(
     for k in (
         "crown_domains",
         "quadratic_domains",
+        "quadratic_float64",
         "alpha_domains",
         "fp64_domains",
         "max_frontier",

@@ -290,8 +290,16 @@ def _face_sliver_problem():
     a = np.array([1.0, 0, 0, dt, 0, 0])
     assert 1.0 / (a @ np.linalg.solve(P, a)) < 0.9 * face  # the sliver case, not a half-space
     p = VerificationProblem(
-        s, ctrl, V, 1, [1.0], 0.001, s.domain_lower.clone(), s.domain_upper.clone(),
-        origin_box=0.01, tolerance=0.0,
+        s,
+        ctrl,
+        V,
+        1,
+        [1.0],
+        0.001,
+        s.domain_lower.clone(),
+        s.domain_upper.clone(),
+        origin_box=0.01,
+        tolerance=0.0,
     )
     return p, float(face)
 

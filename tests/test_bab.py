@@ -510,13 +510,13 @@ def test_quadratic_pass_takes_a_bound_only_where_it_proves_more(lqr_graph):
     )
 
     class Stub:
-        def bound(self, lo, up, rho=None):
+        def bound(self, lo, up, rho=None, lines=None, lambdas=None):
             return stub
 
     bab.quad = Stub()
     bab._bound_s = 0.0  # (set per step by _step)
     state = BaBState.initial(lqr_graph, bab.config)
-    bab._quadratic_pass(state, boxes, torch.arange(B), torch.float32, rho=1.0)
+    bab._quadratic_pass(state, boxes, torch.arange(B), torch.float32, rho=1.0, offset=0.0)
     # row 0: box 0 keeps CROWN's 0.1 (the larger 0.5 carries a 1e13 scale); 1 and 2 take 0.5
     assert float(boxes.lb[0, 0]) == pytest.approx(0.1)
     assert float(boxes.lb[1, 0]) == 0.5 and float(boxes.lb[2, 0]) == 0.5
@@ -525,6 +525,67 @@ def test_quadratic_pass_takes_a_bound_only_where_it_proves_more(lqr_graph):
     assert bool((boxes.lb[1, 1 : K - 1] == 0.5).all())
     assert bool((boxes.lb[[0, 2], 1 : K - 1] == -1.0).all())
     assert state.stats.get("conditional_rho") == 1.0
+
+
+def test_float32_states_lines_take_the_float32_rule_and_near_boxes_get_float64(lqr_graph):
+    """White box: with the states' lines from a float32 CROWN pass, the exact-V bounds are
+    judged by the float32 rule; a box they prove only before that margin is bounded again
+    from the float64 states graph (and proven by it), a box they do not prove is not, and a
+    box whose -F at the centre is already below the rule's margin (around x*, inside the
+    level set) goes to the float64 states graph without the float32 pass."""
+    from lyapverify.bounds.quadratic import QuadraticBounds
+
+    bab = BranchAndBound(lqr_graph, fast_config(quadratic="bounds", quadratic_lines="graph"))
+    K, n = lqr_graph.K, lqr_graph.n
+    B = 4
+    # boxes 0-2 away from x* (their centres lie outside {V <= rho}), box 3 around x*
+    lo = torch.tensor([0.20, 0.21, 0.22, -0.01])[:, None].expand(B, n).clone()
+    up = lo + 0.02
+    lb = torch.full((B, K), -1.0)
+    lb[:, 1 : K - 1] = 0.5  # the margin rows hold (float32 rule): -F decides
+    boxes = Boxes(lo, up, lb.clone(), torch.ones(B, K))
+    f64 = torch.float64
+    # box 0: 5e-4 > 0 but < 1e-3 * scale (near); box 1: 0.5 (proven); box 2: -0.1 (open);
+    # box 3: 5e-4 (proven in float64)
+    negF = {0.20: 5e-4, 0.21: 0.5, 0.22: -0.1, -0.01: 5e-4}
+    calls = []
+
+    class Stub:
+        def lines_from_margins(self, A, bias, magnitude):
+            assert A.shape[1:] == (K - 2, n) and bias.shape[1:] == (K - 2,)
+            return "float32 lines"
+
+        def V_upper(self, lo, up):
+            return torch.zeros(len(lo), dtype=f64)
+
+        def bound(self, lo, up, rho=None, lines=None, lambdas=None):
+            calls.append((len(lo), lines))
+            vals = [negF[round(float(v), 2)] for v in lo[:, 0]]
+            return QuadraticBounds(
+                neg_F_lb=torch.tensor(vals, dtype=f64),
+                V_lb=torch.zeros(len(lo), dtype=f64),
+                scale=torch.ones(len(lo), dtype=f64),
+            )
+
+    class Main:  # the condition graph's float32 CROWN result on the boxes
+        lA = torch.zeros(B, K, n)
+        lbias = torch.zeros(B, K)
+        magnitude = torch.ones(B)
+
+    bab.quad = Stub()
+    bab._bound_s = 0.0
+    state = BaBState.initial(lqr_graph, bab.config)
+    rho = 1e-3  # x* (box 3's centre) lies in the level set, the others' centres do not
+    bab._quadratic_pass(state, boxes, torch.arange(B), torch.float32, rho, 0.0 - rho, Main())
+    # box 3 at once, boxes 0-2 with the lines, box 0 again without them
+    assert calls == [(1, None), (3, "float32 lines"), (1, None)]
+    assert state.stats["quadratic_float64"] == 2
+    proven, _, _ = bab._decide(boxes, torch.float32, 0.0 - rho)
+    assert proven.tolist() == [True, True, False, True]
+    # boxes 0 and 3 hold 5e-4 under float64's rule (stored scale 1e-12 / 1e-3 of S)
+    assert float(boxes.scale[0, 0]) == pytest.approx(1e-9)
+    assert float(boxes.scale[3, 0]) == pytest.approx(1e-9)
+    assert float(boxes.scale[1, 0]) == 1.0  # box 1: the float32 rule (scale S)
 
 
 @pytest.mark.parametrize(

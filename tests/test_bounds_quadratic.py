@@ -99,6 +99,50 @@ def test_quadratic_bounds_contain_sampled_values(which, center, width):
     assert bool((V >= b.V_lb - slack).all())
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_states_lines_from_the_condition_graph_contain_the_sampled_states(dtype):
+    """``quadratic_lines: graph``: the linear bounds of ``x_{k+i}`` read off the condition
+    graph's margin rows hold at sampled states, and so do the exact-V bounds built on them
+    (float32 within the float32 rule's scale); in float64 they are the states graph's."""
+    p = _quadrotor_problem(M=2)
+    graph = ConditionGraph(p, rho_graph=0.0)
+    q, k, n = graph.quadratic(), graph.level_index, p.n
+    g = torch.Generator().manual_seed(7)
+    scale = (p.upper - p.lower).double() / 2
+    lo, up = _random_boxes(0.3, 0.2, 64, n, g)
+    lo, up = (lo * scale).to(dtype).double(), (up * scale).to(dtype).double()
+    r = graph.graph(dtype).bound(
+        lo.to(dtype),
+        up.to(dtype),
+        method="crown",
+        need_upper=False,
+        return_A=True,
+        return_magnitude=True,
+    )
+    lines = q.lines_from_margins(r.lA[:, 1:k], r.lbias[:, 1:k], r.magnitude)
+    lA, lb, uA, ub, _ = lines
+    assert lA.dtype == torch.float64 and lA.shape == (64, p.M, n, n)
+    m = 300
+    x = lo[:, None] + (up - lo)[:, None] * torch.rand(64, m, n, generator=g, dtype=torch.float64)
+    with torch.no_grad():  # the exported graph's own values (its constants are float32's)
+        y = graph.graph(torch.float64).forward(x.reshape(-1, n)).reshape(64, m, -1)
+    low = y[..., 1:k].reshape(64, m, p.M, 2, n)[:, :, :, 0] + q.lower  # x_{k+i}: [B, m, M, n]
+    lin_lo = torch.einsum("bmij,bsj->bsmi", lA, x) + lb[:, None]
+    lin_up = torch.einsum("bmij,bsj->bsmi", uA, x) + ub[:, None]
+    slack = (1e-4 if dtype == torch.float32 else 1e-9) * (1.0 + r.magnitude.double())
+    slack = slack[:, None, None, None]
+    assert bool((lin_lo <= low + slack).all()) and bool((low <= lin_up + slack).all())
+    b = q.bound(lo, up, lines=lines)
+    negF = y[..., 0].amin(dim=1)
+    tau = 1e-5 if dtype == torch.float32 else 1e-10
+    assert bool((negF >= b.neg_F_lb - tau * b.scale).all())
+    if dtype == torch.float64:
+        ref = q.bound(lo, up)
+        assert torch.allclose(
+            b.neg_F_lb, ref.neg_F_lb, rtol=0.0, atol=1e-9 * float(ref.scale.max())
+        )
+
+
 def test_quadratic_bound_proves_near_origin_boxes_crown_does_not():
     """The point of the module: boxes as wide as their distance to x* (LQR pendulum, M = 1)."""
     p = make_problem(M=1)
@@ -127,13 +171,47 @@ def test_bab_with_and_without_quadratic_bounds_agree_and_it_saves_domains():
     assert math.isclose(on.proven_volume, on.region_volume, rel_tol=1e-9)
 
 
-def test_planted_violation_is_found_with_quadratic_bounds():
+def test_states_lines_from_the_graph_prove_what_the_states_graph_proves():
+    """``quadratic_lines: graph`` verifies what ``states`` verifies, with about as many
+    domains, and runs the float64 states graph on only part of the exact-V boxes."""
+    p = make_problem(M=2, origin_box=0.002)
+    graph = ConditionGraph(p, rho_graph=0.0)
+    base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
+    new, _ = BranchAndBound(graph, BaBConfig(quadratic_lines="graph", **base)).run(
+        10.0, progress=False
+    )
+    old, _ = BranchAndBound(graph, BaBConfig(quadratic_lines="states", **base)).run(
+        10.0, progress=False
+    )
+    assert new.status == old.status == "verified"
+    assert math.isclose(new.proven_volume, new.region_volume, rel_tol=1e-9)
+    assert abs(new.stats["domains"] - old.stats["domains"]) <= 0.05 * old.stats["domains"]
+    assert old.stats["quadratic_float64"] == old.stats["quadratic_domains"]
+    assert new.stats.get("quadratic_float64", 0) < new.stats["quadratic_domains"]
+
+
+def test_auto_states_lines_are_the_graphs_for_a_neural_controller_only():
+    from lyapverify.bab import quadratic_lines
+
+    lin = make_problem(M=1).controller
+    mlp = _quadrotor_problem().controller
+    assert isinstance(lin, nets.LinearController)
+    assert quadratic_lines("auto", lin) == "float64"
+    assert quadratic_lines("auto", mlp) == "graph"
+    assert quadratic_lines("states", mlp) == "states"
+    graph = ConditionGraph(_quadrotor_problem(), rho_graph=0.0)
+    assert BranchAndBound(graph, BaBConfig()).lines == "graph"
+
+
+@pytest.mark.parametrize("lines", ["graph", "float64", "states"])
+def test_planted_violation_is_found_with_quadratic_bounds(lines):
     s, K, P = lqr_pendulum()
     p = make_problem(M=2, controller=WeakenedController(K))
     graph = ConditionGraph(p, rho_graph=12.0)
     assert graph.quadratic() is not None
     base = dict(attack_interval=4, attack_boxes=32, presplit=64, min_frontier=256)
-    res, _ = BranchAndBound(graph, BaBConfig(**base)).run(12.0, progress=False)
+    cfg = BaBConfig(quadratic_lines=lines, **base)
+    res, _ = BranchAndBound(graph, cfg).run(12.0, progress=False)
     assert res.status == "falsified"
     assert res.stats.get("quadratic_domains", 0) > 0
     assert simulate_violation(p, res.counterexample["x"], 12.0) > 0
@@ -160,6 +238,10 @@ def test_bad_quadratic_setting_is_one_line_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "verifier.quadratic" in err[0] and "bad.yaml" in err[0]
     off = verify_spec(tmp_path, "off", 5.0, extra_verifier=", quadratic: off")  # YAML's False
     assert main(["run", str(off), "--no-progress"]) == 0
+    lines = verify_spec(tmp_path, "lines", 5.0, extra_verifier=", quadratic_lines: both")
+    assert main(["run", str(lines), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "verifier.quadratic_lines" in err[0] and "lines.yaml" in err[0]
 
 
 @pytest.mark.parametrize(
@@ -194,6 +276,14 @@ def test_conditional_rows_bound_the_rows_inside_the_level_set(which, center, wid
     ok = (rows >= b.cond_lb[:, None, :] - slack) | ~inside[..., None]
     assert bool(ok.all())
     assert int(inside.sum()) > 1000  # the check is not vacuous
+    # at the multipliers the search found (a float32 pass's retry): the same bounds, no search
+    again = q.bound(lo, up, rho=rho, lambdas=b.cond_lambda)
+    assert bool((again.cond_lambda <= b.cond_lambda).all())  # 0 where no gain
+    held = b.cond_lb >= 0
+    assert bool((again.cond_lb[held] >= 0).all())
+    assert bool((again.cond_lb >= b.cond_lb - 1e-6 * b.cond_scale).all())
+    ok = (rows >= again.cond_lb[:, None, :] - slack) | ~inside[..., None]
+    assert bool(ok.all())
     # and where the plain bound on -F fails, it is stronger somewhere (the point of step 5)
     fails = b.neg_F_lb < 0
     if which == "quadrotor":
@@ -268,6 +358,9 @@ def test_conditional_margin_rows_reach_the_constrained_minimum():
     def cond_rows(grid, refine):
         qq = copy.copy(q)
         qq.lambda_grid, qq.lambda_refine = grid, refine
+        # every row refined: the rows checked here stay below 0 (the give-up only decides
+        # which of those are worth refining in a proof, where only proven rows are used)
+        qq.refine_give_up = None
         return qq.bound(lo, up, rho=rho).cond_lb[:, 1:]
 
     plain = cond_rows((), ())  # no multiplier: the plain linear bound
@@ -293,3 +386,27 @@ def test_conditional_margin_rows_reach_the_constrained_minimum():
     gain_new, gain_old = torch.tensor(gain_new), torch.tensor(gain_old)
     assert float(gain_new.min()) > 0.9 and float(gain_new.median()) > 0.99
     assert float(gain_old.median()) < 0.7
+
+
+@pytest.mark.parametrize("baseline", ["states", "search-full"])
+def test_exact_v_benchmark_compares_the_lines_and_the_search_in_one_run(tmp_path, baseline):
+    """``tools/bench_quadratic.py --baseline states | search-full`` runs both settings on a
+    shipped spec and reports the same verdict with its domain and time ratios."""
+    import importlib.util
+    import json
+
+    from conftest import REPO
+
+    path = REPO / "tools" / "bench_quadratic.py"
+    spec = importlib.util.spec_from_file_location("bench_quadratic", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "rows.json"
+    argv = ["--specs", "path_tracking_M1", "--baseline", baseline, "--json", str(out)]
+    assert mod.main(argv) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["auto"]["status"] == row[baseline]["status"] == "verified"
+    assert row["domain_ratio"] > 0 and row["time_ratio"] > 0
+    if baseline == "states":
+        assert row["states"]["quadratic_float64"] == row["states"]["quadratic_domains"]
+        assert 0 < row["auto"]["quadratic_float64"] < row["auto"]["quadratic_domains"]

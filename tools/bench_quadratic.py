@@ -8,6 +8,12 @@
 ``--baseline search4`` compares against the conditional rows with the earlier multiplier
 search (the four multiples 0.5, 1, 2, 4 of lambda_0 instead of :func:`dual_search`'s grid and
 refinement), i.e. measures what the search adds.
+``--baseline search-full`` compares against the grid tried in ascending order with every
+row refined (before ``REFINE_GIVE_UP`` and the grid's order), i.e. measures what those save.
+``--baseline states`` compares against ``quadratic_lines: states`` (the states' linear bounds
+from a float64 pass over the states graph for every box, instead of the condition graph's own
+CROWN pass), i.e. measures what reading them off the condition graph saves; ``--lines`` sets
+the compared run's ``quadratic_lines`` (default: the spec's, ``auto``).
 
 Runs the shipped verify specs whose certificate is quadratic (path tracking M = 1, 2, 3, the
 LQR pendulum M = 3, and the 6-D quadrotor LQR pair M = 1), once with ``quadratic: auto`` and
@@ -52,9 +58,10 @@ def bench_text(text: str, key: str, value: str) -> str:
     return text + f"\nverifier: {{{inner}}}\n"
 
 
-def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
+def quadratic_spec(name: str, mode: str, out_dir: Path, lines: str | None = None) -> Path:
     """``specs/<name>.yaml`` with V from ``lyapunov.pt`` as ``type: quadratic`` and
-    ``verifier.quadratic: <mode>``, written to ``out_dir`` (absolute model paths)."""
+    ``verifier.quadratic: <mode>`` (and ``quadratic_lines: <lines>`` if given), written to
+    ``out_dir`` (absolute model paths)."""
     src = (REPO / "specs" / f"{name}.yaml").read_text()
     model = (REPO / "models" / name).resolve()
     text = re.sub(
@@ -63,28 +70,34 @@ def quadratic_spec(name: str, mode: str, out_dir: Path) -> Path:
         src,
     )
     text = bench_text(text, "quadratic", mode)
-    path = out_dir / f"{name.replace('/', '_')}_{mode}.yaml"
+    if lines is not None:
+        text = bench_text(text, "quadratic_lines", lines)
+    path = out_dir / f"{name.replace('/', '_')}_{mode}{'_' + lines if lines else ''}.yaml"
     path.write_text(text)
     return path
 
 
-def run_one(path: Path, timeout: float | None, search4: bool = False) -> dict:
-    """One in-process verify run; ``search4``: the conditional rows' earlier multiplier
-    search (set on the run's :class:`QuadraticDecrease` through ``ConditionGraph.quadratic``)."""
+def run_one(path: Path, timeout: float | None, search: str | None = None) -> dict:
+    """One in-process verify run; ``search``: an earlier multiplier search of the conditional
+    rows, set on the run's :class:`QuadraticDecrease` through ``ConditionGraph.quadratic``:
+    ``search4`` (four multiples of lambda_0) or ``search-full`` (the grid in ascending order,
+    every row refined)."""
     from lyapverify import verify
     from lyapverify.bab import ConditionGraph
     from lyapverify.bounds.quadratic import FOUR_MULTIPLES
 
     kw = {"timeout": timeout} if timeout else {}
-    if not search4:
+    if search is None:
         r = verify(path, **kw)
     else:
         build = ConditionGraph.quadratic
 
         def quadratic(self, method="crown"):
             q = build(self, method)
-            if q is not None:
+            if q is not None and search == "search4":
                 q.lambda_grid, q.lambda_refine = FOUR_MULTIPLES
+            elif q is not None:
+                q.lambda_grid, q.refine_give_up = tuple(sorted(q.lambda_grid)), None
             return q
 
         ConditionGraph.quadratic = quadratic
@@ -96,6 +109,7 @@ def run_one(path: Path, timeout: float | None, search4: bool = False) -> dict:
         "status": r.status,
         "domains": int(r.bab.get("domains", 0)),
         "quadratic_domains": int(r.bab.get("quadratic_domains", 0)),
+        "quadratic_float64": int(r.bab.get("quadratic_float64", 0)),
         "verify_s": float(r.timing.get("verify_s", float("nan"))),
         "roa": None if r.roa is None else float(r.roa["volume"]),
     }
@@ -135,7 +149,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--specs", default=",".join(SPECS))
     ap.add_argument("--timeout", type=float, default=None, help="seconds per run")
-    ap.add_argument("--baseline", choices=("off", "bounds", "search4"), default="off")
+    ap.add_argument(
+        "--baseline", choices=("off", "bounds", "search4", "search-full", "states"), default="off"
+    )
+    ap.add_argument(
+        "--lines",
+        choices=("auto", "graph", "float64", "states"),
+        default=None,
+        help="quadratic_lines of the compared run (default: the spec's)",
+    )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     import torch
@@ -146,9 +168,11 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.specs.split(","):
             res = {}
             for mode in ("auto", args.baseline):
-                search4 = mode == "search4"
-                spec = quadratic_spec(name, "auto" if search4 else mode, Path(tmp))
-                runs = [run_one(spec, args.timeout, search4) for _ in range(args.repeat)]
+                search = mode if mode in ("search4", "search-full") else None
+                base = "auto" if mode in ("search4", "search-full", "states") else mode
+                lines = "states" if mode == "states" else args.lines
+                spec = quadratic_spec(name, base, Path(tmp), lines)
+                runs = [run_one(spec, args.timeout, search) for _ in range(args.repeat)]
                 res[mode] = median_of(runs)
             a, o = res["auto"], res[args.baseline]
             row = ratio_row(name, a, o, baseline=args.baseline, auto=a, **{args.baseline: o})

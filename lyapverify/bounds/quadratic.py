@@ -32,12 +32,17 @@ quadratic is kept exact and only the closed-loop states are relaxed:
    splitting it along the level set's surface. ``lambda = 0`` is the plain bound; the dual
    ``lambda -> min_box [l + lambda (V - rho)]`` is concave, so the best ``lambda`` is found
    per row on ``lambda_0 2^t``, ``lambda_0 = relu(-l_min) / (V_max - rho)``: a grid
-   ``t = -9, -6, ..., 15``, refined around its best by ``+- 1.5``, ``+- 0.75`` and
-   ``+- 0.375`` (:func:`dual_search`). Only rows not yet proven are searched, only in boxes
+   ``t = -9, -6, ..., 15`` (tried from 3 outwards), refined around its best by ``+- 1.5``,
+   ``+- 0.75`` and ``+- 0.375`` unless the grid left the row far below 0
+   (:func:`dual_search`). Only rows not yet proven are searched, only in boxes
    that straddle the level set, and a box's other margin rows only once ``-F`` and its worst
    margin row came out proven (a box is proven only if all its rows are). Every
    ``lambda >= 0`` gives a sound bound and each row keeps its best, so the search decides
    tightness, not soundness.
+
+Step 1's linear bounds may also come from the condition graph's own CROWN pass (its margin
+rows are the states minus or from X's bounds, :meth:`QuadraticDecrease.lines_from_margins`),
+which saves the states graph's pass; they are then as exact as that pass's precision.
 
 Near the equilibrium the states graph is almost affine, ``Delta`` is ``O(w^2 + w |d|)``, and
 the bound on ``-F`` keeps ``-F``'s own ``|d|^2`` scale: boxes of width comparable to ``|d|``
@@ -67,6 +72,8 @@ class QuadraticBounds:
     # the condition graph's order) over box ∩ {V <= rho}, and their magnitude scale
     cond_lb: torch.Tensor | None = None
     cond_scale: torch.Tensor | None = None
+    # the multiplier each conditional row's bound was taken at (0: the plain bound)
+    cond_lambda: torch.Tensor | None = None
 
 
 def concave_box_max(
@@ -127,11 +134,31 @@ def quadratic_box_max(
     return concave_box_max(Hc, gc, cc, lo, up, iters) + lp * (r * r).sum(dim=1)
 
 
-# the multiplier search of step 5: log2 grid of lambda / lambda_0, then refinement half-widths
-LAMBDA_GRID = (-9.0, -6.0, -3.0, 0.0, 3.0, 6.0, 9.0, 12.0, 15.0)
+# the multiplier search of step 5: log2 grid of lambda / lambda_0 in the order tried (a row
+# leaves once proven, and on the quadrotor M = 3 pair nearly all rows proven on the grid are
+# proven at 3 or 6; the set decides which rows are proven, the order only how soon), then
+# refinement half-widths
+LAMBDA_GRID = (3.0, 6.0, 0.0, 9.0, -3.0, 12.0, -6.0, 15.0, -9.0)
 LAMBDA_REFINE = (1.5, 0.75, 0.375)
+# rows the grid left below -REFINE_GIVE_UP * |plain bound| are not refined: on the quadrotor
+# M = 3 pair that is 35 % of the refined rows and 0.5 % of the rows refinement proves
+REFINE_GIVE_UP = 0.7
 # the earlier search, four multiples 0.5, 1, 2, 4 of lambda_0 (a baseline for benchmarks)
 FOUR_MULTIPLES = ((-1.0, 0.0, 1.0, 2.0), ())
+
+
+def at_multipliers(
+    evaluate: Any, lam: torch.Tensor, start: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows' bounds at given multipliers ``lam: [T]`` (no search; 0 keeps ``start``), with
+    :func:`dual_search`'s ``evaluate`` (refining precision) and return value."""
+    best = start.clone()
+    sel = (lam > 0).nonzero().reshape(-1)
+    if len(sel) > 0:
+        val = torch.nan_to_num(evaluate(lam[sel], sel, True), nan=-math.inf)
+        take = val > best[sel]
+        best[sel[take]] = val[take]
+    return best, torch.where(best > start, lam, torch.zeros_like(lam))
 
 
 def dual_search(
@@ -140,6 +167,7 @@ def dual_search(
     start: torch.Tensor,
     grid: Sequence[float] = LAMBDA_GRID,
     refine: Sequence[float] = LAMBDA_REFINE,
+    give_up: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The best of the multipliers ``lambda = lam0 2^t`` (step 5), per row: ``[T]`` each.
 
@@ -147,8 +175,9 @@ def dual_search(
     rows ``sel`` at ``lambda = lam`` (``refining``: a refinement step, which may be computed
     more tightly). ``start: [T]`` is the bound already held (``lambda = 0``). ``t`` runs over
     ``grid``, then ``t_best +- h`` for each ``h`` in ``refine``; a row leaves the search once
-    its bound is > 0 (proven). Returns ``(best bound, its lambda)`` (lambda 0 where ``start``
-    stayed best).
+    its bound is > 0 (proven). ``give_up``: rows whose grid bound is still below
+    ``-give_up * |start|`` are not refined (None: every row is). Returns
+    ``(best bound, its lambda)`` (lambda 0 where ``start`` stayed best).
     """
     best = start.clone()
     best_t = torch.full_like(lam0, math.nan)
@@ -168,9 +197,12 @@ def dual_search(
     for t in grid:
         sel = active()
         attempt(torch.full((len(sel),), float(t), dtype=lam0.dtype, device=lam0.device), sel)
+    hopeless = torch.zeros_like(best, dtype=torch.bool)
+    if give_up is not None:
+        hopeless = ~(best >= -float(give_up) * start.abs())
     for h in refine:
         sel = active()
-        sel = sel[~torch.isnan(best_t[sel])]
+        sel = sel[~torch.isnan(best_t[sel]) & ~hopeless[sel]]
         centre = best_t[sel].clone()
         attempt(centre - h, sel, True)
         attempt(centre + h, sel, True)
@@ -186,8 +218,8 @@ class QuadraticDecrease:
     symmetric positive definite; ``x_eq: [n]``; ``sigma`` (M weights) and ``alpha`` as in
     eq:generalized_loss. ``iters``: FISTA steps of the box maximisations;
     ``search_iters``: FISTA steps for each multiplier of the grid (the refinement uses ``iters``);
-    ``lambda_grid``, ``lambda_refine``: the conditional rows' multiplier search
-    (:func:`dual_search`; :data:`FOUR_MULTIPLES` is the earlier search).
+    ``lambda_grid``, ``lambda_refine``, ``refine_give_up``: the conditional rows' multiplier
+    search (:func:`dual_search`; :data:`FOUR_MULTIPLES` is the earlier search).
     """
 
     def __init__(
@@ -205,6 +237,7 @@ class QuadraticDecrease:
         search_iters: int = 20,
         lambda_grid: Sequence[float] = LAMBDA_GRID,
         lambda_refine: Sequence[float] = LAMBDA_REFINE,
+        refine_give_up: float | None = REFINE_GIVE_UP,
     ):
         self.states = states
         self.M = len(sigma)
@@ -229,18 +262,58 @@ class QuadraticDecrease:
         )
         self.lambda_grid = tuple(float(t) for t in lambda_grid)
         self.lambda_refine = tuple(float(h) for h in lambda_refine)
+        self.refine_give_up = refine_give_up
+
+    def V_upper(self, lo: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+        """``[B]``: the interval bound ``max_box V <= sum_jk |Q_jk| d_j d_k`` with
+        ``d = max(|lo - x*|, |up - x*|)`` (float64); a part of :meth:`bound`'s scale."""
+        d = torch.maximum((lo.double() - self.x_eq).abs(), (up.double() - self.x_eq).abs())
+        return ((d @ self.Qabs) * d).sum(dim=1)
+
+    def lines_from_margins(
+        self, A: torch.Tensor, bias: torch.Tensor, magnitude: torch.Tensor | None
+    ) -> tuple:
+        """Step 1's linear bounds read off the condition graph's own CROWN pass instead of the
+        states graph's: its margin rows ``x_{k+i} - lower >= A x + bias`` and
+        ``upper - x_{k+i} >= A x + bias`` (``A: [B, 2 M n, n]``, ``bias: [B, 2 M n]``, the
+        graph's order, any float dtype) give ``lA x + lb <= x_{k+i} <= uA x + ub``.
+        Returns ``(lA [B, M, n, n], lb [B, M, n], uA, ub, magnitude)`` in float64 for
+        :meth:`bound`'s ``lines``. The bounds are as exact as the pass that made them (a
+        float32 pass: the float32 rule applies to what is built on them)."""
+        if self.lower is None or self.upper is None:
+            raise ValueError("lines_from_margins needs the domain (lower, upper)")
+        B, n, M = A.shape[0], self.n, self.M
+        A = A.to(torch.float64).reshape(B, M, 2, n, n)
+        bias = bias.to(torch.float64).reshape(B, M, 2, n)
+        lA, lb = A[:, :, 0], bias[:, :, 0] + self.lower
+        uA, ub = -A[:, :, 1], self.upper - bias[:, :, 1]
+        return lA, lb, uA, ub, magnitude
 
     def bound(
-        self, lo: torch.Tensor, up: torch.Tensor, rho: float | None = None
+        self,
+        lo: torch.Tensor,
+        up: torch.Tensor,
+        rho: float | None = None,
+        lines: tuple | None = None,
+        lambdas: torch.Tensor | None = None,
     ) -> QuadraticBounds:
         """``lo, up: [B, n]`` (any float dtype; bounded in float64) -> :class:`QuadraticBounds`;
-        with ``rho`` (and ``lower``/``upper`` given) also the conditional rows (step 5)."""
+        with ``rho`` (and ``lower``/``upper`` given) also the conditional rows (step 5).
+        ``lines``: step 1's linear bounds (:meth:`lines_from_margins`) instead of CROWN on
+        the states graph. ``lambdas: [B, 1 + 2 M n]``: the conditional rows' multipliers
+        (e.g. an earlier result's ``cond_lambda``) instead of the search."""
         f64 = torch.float64
         lo, up = lo.to(f64), up.to(f64)
         B, n, M = lo.shape[0], self.n, self.M
-        res = self.states.bound(lo, up, method=self.method, return_A=True, return_magnitude=True)
-        lA, uA = res.lA.reshape(B, M, n, n), res.uA.reshape(B, M, n, n)
-        lb, ub = res.lbias.reshape(B, M, n), res.ubias.reshape(B, M, n)
+        if lines is None:
+            res = self.states.bound(
+                lo, up, method=self.method, return_A=True, return_magnitude=True
+            )
+            lA, uA = res.lA.reshape(B, M, n, n), res.uA.reshape(B, M, n, n)
+            lb, ub = res.lbias.reshape(B, M, n), res.ubias.reshape(B, M, n)
+            magnitude = res.magnitude
+        else:
+            lA, lb, uA, ub, magnitude = lines
         m, r = 0.5 * (lo + up), 0.5 * (up - lo)  # [B, n]
         P, p = 0.5 * (lA + uA), 0.5 * (lb + ub) - self.x_eq  # z_i = P_i x + p_i
         dA, db = 0.5 * (uA - lA), 0.5 * (ub - lb)
@@ -272,19 +345,20 @@ class QuadraticDecrease:
         vz = ((zmax @ self.Qabs) * zmax).sum(dim=2)  # [B, M]
         v0 = ((dmax @ self.Qabs) * dmax).sum(dim=1)
         scale = 1.0 + (vz * s).sum(dim=1) + v0 + (cross * s).sum(dim=1)
-        if res.magnitude is not None:
-            scale = torch.maximum(scale, res.magnitude.to(f64).reshape(-1))
+        if magnitude is not None:
+            scale = torch.maximum(scale, magnitude.to(f64).reshape(-1))
         out = QuadraticBounds(neg_F_lb=-F_ub, V_lb=V_lb.clamp(min=0.0), scale=scale)
         if rho is not None and self.lower is not None and self.upper is not None:
             V_ub = v0  # >= max_box V (interval bound)
             quad = (H, g, c, (cross * s).sum(dim=1))
-            out.cond_lb, out.cond_scale = self._conditional(
-                lo, up, float(rho), quad, (lA, lb, uA, ub), -F_ub, V_ub, scale
+            out.cond_lb, out.cond_scale, out.cond_lambda = self._conditional(
+                lo, up, float(rho), quad, (lA, lb, uA, ub), -F_ub, V_ub, scale, lambdas
             )
         return out
 
-    def _conditional(self, lo, up, rho, quad, lin, neg_F_lb, V_ub, scale):
-        """Step 5: ``([B, 1 + 2 M n], [B, 1 + 2 M n])`` conditional lower bounds and scales."""
+    def _conditional(self, lo, up, rho, quad, lin, neg_F_lb, V_ub, scale, lambdas=None):
+        """Step 5: ``([B, 1 + 2 M n],) * 3``: conditional lower bounds, scales and multipliers
+        (searched, or the given ``lambdas``)."""
         B, n, M = lo.shape[0], self.n, self.M
         H, g, c, cross = quad
         lA, lb, uA, ub = lin  # [B, M, n, n], [B, M, n]
@@ -299,7 +373,13 @@ class QuadraticDecrease:
         gap = (V_ub - rho).clamp(min=1e-12)  # [B]
         best, lam_used = plain.clone(), torch.zeros_like(plain)
         bestF, lamF = neg_F_lb.clone(), torch.zeros_like(neg_F_lb)
-        search = self.lambda_grid, self.lambda_refine
+        grid = self.lambda_grid, self.lambda_refine, self.refine_give_up
+
+        def search(evaluate, lam0, start, bi, ri):
+            """Rows ``(bi, ri)`` of ``lambdas``' layout: searched, or at the given multipliers."""
+            if lambdas is None:
+                return dual_search(evaluate, lam0, start, *grid)
+            return at_multipliers(evaluate, lambdas[bi, ri].to(start), start)
 
         def steps(refining: bool) -> int:
             return self.iters if refining else self.search_iters
@@ -321,8 +401,8 @@ class QuadraticDecrease:
                 )
                 return -cm + bb[sel] + lam * (v0 - rho)
 
-            best[bi, ri], lam_used[bi, ri] = dual_search(
-                value, -plain[bi, ri] / gap[bi], plain[bi, ri], *search
+            best[bi, ri], lam_used[bi, ri] = search(
+                value, -plain[bi, ri] / gap[bi], plain[bi, ri], bi, ri + 1
             )
 
         # -F: -F >= -(q + cross); min_box[-q - cross + lam (V - rho)]
@@ -344,8 +424,8 @@ class QuadraticDecrease:
                 )
                 return -qm - cross[box] - lam * rho
 
-            bestF[fi], lamF[fi] = dual_search(
-                decrease_row, -neg_F_lb[fi] / gap[fi], neg_F_lb[fi], *search
+            bestF[fi], lamF[fi] = search(
+                decrease_row, -neg_F_lb[fi] / gap[fi], neg_F_lb[fi], fi, torch.zeros_like(fi)
             )
         # A box is proven only if every row is: search each box's worst margin row first, and
         # the rest only for boxes whose searched rows all came out >= 0 (the others keep their
@@ -365,4 +445,4 @@ class QuadraticDecrease:
         lin_mag = (a.abs() * xmax[:, None]).sum(2) + b.abs()  # |a x| + |b| on the box
         mag = torch.cat([scale[:, None], scale[:, None] + lin_mag], dim=1)
         cond_scale = mag + lam_all * (V_ub + abs(rho) + abs(v0))[:, None]
-        return cond, cond_scale
+        return cond, cond_scale, lam_all

@@ -241,6 +241,11 @@ class VerifierSpec(StrictModel):
     # exact-V bounds when V is quadratic: auto (with conditional rows over box ∩ {V <= rho}),
     # bounds (exact-V bounds only), off
     quadratic: Literal["auto", "bounds", "off"] = "auto"
+    # where the exact-V bounds take the states' linear bounds from: graph (the condition graph's
+    # own CROWN pass, no second pass over the states graph) | float64 (only from its float64
+    # passes) | states (the float64 states graph) | auto (float64 for a linear controller,
+    # else graph)
+    quadratic_lines: Literal["auto", "graph", "float64", "states"] = "auto"
     # selective alpha-CROWN (method crown): boxes CROWN leaves open within alpha_gap (relative
     # decrease gap, bab.decrease_gap) of proven get alpha_iterations of alpha-CROWN (0: off)
     alpha_gap: NonNegativeFloat = 0.0
