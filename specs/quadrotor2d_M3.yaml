@@ -4,6 +4,8 @@
 # Verified at rho 0.89 with the exact-V bounds (docs/synthesis.md, 2D quadrotor; stop 19:
 # `lyapverify batch <this spec> --workers 2 --split always`, 4640 s on the 2 cores, 23.4 M domains):
 # 71.36 of 2714 (at 0.85: 64.19, 4495 s, 16.1 M; at 0.8: 55.73, 4462 s, 11.1 M; single-process runs).
+# At 0.92 (stop 20, the same command, 6986 s, 30.2 M domains): falsified, x_{k+1} leaves X
+# through theta_dot = 3 at V = 0.91995 (a box centre; PGD had found no violation below 1.0036).
 # The stop-16 pair: 42.45 at 0.65.
 task: verify
 system: {name: quadrotor2d}

@@ -410,3 +410,25 @@ def test_exact_v_benchmark_compares_the_lines_and_the_search_in_one_run(tmp_path
     if baseline == "states":
         assert row["states"]["quadratic_float64"] == row["states"]["quadratic_domains"]
         assert 0 < row["auto"]["quadratic_float64"] < row["auto"]["quadratic_domains"]
+
+
+def test_states_lines_step_benchmark_runs_both_settings_on_the_same_boxes(tmp_path, capsys):
+    import importlib.util
+
+    from conftest import REPO
+
+    path = REPO / "tools" / "bench_states_lines.py"
+    spec = importlib.util.spec_from_file_location("bench_states_lines", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    sp = REPO / "specs" / "quadrotor2d_lqr_M1.yaml"
+    argv = [str(sp), "--grow", "1", "--boxes", "64", "--repeat", "1"]
+    assert mod.main(argv) == 0
+    out = capsys.readouterr().out
+    lines = [ln.split() for ln in out.splitlines() if ln.startswith("  ")]
+    assert [ln[0] for ln in lines[:2]] == ["graph", "states"]
+    assert lines[0][2] == lines[1][2]  # the same boxes proven
+    with pytest.raises(SystemExit) as e:
+        mod.main([str(sp), "--boxes", "0"])
+    assert e.value.code == 2
+    assert "--boxes and --repeat must be positive" in capsys.readouterr().err

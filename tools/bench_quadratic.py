@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Exact-V bounds (``verifier.quadratic: auto``) against CROWN alone (``off``), same run.
 
-    python tools/bench_quadratic.py [--repeat 1] [--baseline off|bounds] [--json OUT]
+    python tools/bench_quadratic.py [--repeat 1] [--baseline off|bounds|search4|search-full|states]
+        [--specs a,b] [--lines auto|graph|float64|states] [--rho R] [--timeout S] [--json OUT]
 
 ``--baseline bounds`` compares against the exact-V bounds without their conditional rows
 (``quadratic: bounds``), i.e. measures what the rows over ``box ∩ {V <= rho}`` add.
@@ -58,7 +59,9 @@ def bench_text(text: str, key: str, value: str) -> str:
     return text + f"\nverifier: {{{inner}}}\n"
 
 
-def quadratic_spec(name: str, mode: str, out_dir: Path, lines: str | None = None) -> Path:
+def quadratic_spec(
+    name: str, mode: str, out_dir: Path, lines: str | None = None, rho: float | None = None
+) -> Path:
     """``specs/<name>.yaml`` with V from ``lyapunov.pt`` as ``type: quadratic`` and
     ``verifier.quadratic: <mode>`` (and ``quadratic_lines: <lines>`` if given), written to
     ``out_dir`` (absolute model paths)."""
@@ -72,6 +75,8 @@ def quadratic_spec(name: str, mode: str, out_dir: Path, lines: str | None = None
     text = bench_text(text, "quadratic", mode)
     if lines is not None:
         text = bench_text(text, "quadratic_lines", lines)
+    if rho is not None:
+        text = re.sub(r"(?m)^rho:.*$", f"rho: {rho}", text)
     path = out_dir / f"{name.replace('/', '_')}_{mode}{'_' + lines if lines else ''}.yaml"
     path.write_text(text)
     return path
@@ -158,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="quadratic_lines of the compared run (default: the spec's)",
     )
+    ap.add_argument("--rho", type=float, default=None, help="replace the specs' rho")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     import torch
@@ -171,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                 search = mode if mode in ("search4", "search-full") else None
                 base = "auto" if mode in ("search4", "search-full", "states") else mode
                 lines = "states" if mode == "states" else args.lines
-                spec = quadratic_spec(name, base, Path(tmp), lines)
+                spec = quadratic_spec(name, base, Path(tmp), lines, args.rho)
                 runs = [run_one(spec, args.timeout, search) for _ in range(args.repeat)]
                 res[mode] = median_of(runs)
             a, o = res["auto"], res[args.baseline]
