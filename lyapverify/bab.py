@@ -832,7 +832,10 @@ class BranchAndBound:
         self.quad = None
         if self.config.quadratic in ("auto", "bounds") and self.config.method != "ibp":
             self.quad = graph.quadratic(self.config.method)
-        self.lines = quadratic_lines(self.config.quadratic_lines, self.problem.controller)
+        # (problems other than eq:verifier_condition's, e.g. the RL condition, have no
+        # exact-V bounds and may have no single controller)
+        ctrl = getattr(self.problem, "controller", None)
+        self.lines = quadratic_lines(self.config.quadratic_lines, ctrl)
 
     # -- one level ----------------------------------------------------------------------
     def run(
