@@ -341,9 +341,8 @@ class QuadraticDecrease:
         V_lb = -concave_box_max(negQ, zero, zero[:, 0], d_lo, d_hi, self.iters)
         # magnitude: |z|_Q^2-sized terms, |V| on the box and the engine's intermediates
         zmax = zc.abs() + zr + delta
-        dmax = torch.maximum(d_lo.abs(), d_hi.abs())
         vz = ((zmax @ self.Qabs) * zmax).sum(dim=2)  # [B, M]
-        v0 = ((dmax @ self.Qabs) * dmax).sum(dim=1)
+        v0 = self.V_upper(lo, up)
         scale = 1.0 + (vz * s).sum(dim=1) + v0 + (cross * s).sum(dim=1)
         if magnitude is not None:
             scale = torch.maximum(scale, magnitude.to(f64).reshape(-1))
