@@ -153,11 +153,61 @@ class Saturation(nn.Module):
         return v
 
 
+class RateGuard(nn.Module):
+    """Hold a rate state's next value inside its limits shrunk by ``margin`` (no parameters).
+
+    For a state with ``x+_j = x_j + kappa d``, ``d = a . u`` (:class:`RateChannel`), the part
+    of ``u`` along ``a`` is clamped to ``d' in [lo, hi]``, ``lo = (lower_j + margin - x_j) /
+    kappa``, ``hi = (upper_j - margin - x_j) / kappa``, so that ``x+_j`` lies in ``[lower_j +
+    margin, upper_j - margin]``; then ``u' = sat(u + a (d' - d) / |a|^2)``. Inside the shrunk
+    limits ``lo <= 0 <= hi``, so d moves towards 0 and (for the quadrotor's ``a = (1, -1)``) u
+    stays in its box; the final ``sat`` covers the margin band. The clamp is written with
+    ReLUs, ``e = lo + relu(d - lo)``, ``d' = hi - relu(hi - e)``, so the bound engine needs
+    no new operator. ``x: [B, n]``, ``u: [B, m]`` -> ``[B, m]``.
+
+    The verifier proves the condition for the controller as a whole; the guard only removes
+    one way for it to fail (a rate overshoot out of X), it is not assumed by any bound.
+    """
+
+    def __init__(self, channel: Any, lower: float, upper: float, margin: float, sat: nn.Module):
+        super().__init__()
+        if not channel.kappa > 0:
+            raise ValueError(f"rate channel kappa must be positive, got {channel.kappa}")
+        if not 0 <= margin < (upper - lower) / 2:
+            raise ValueError(f"margin must be in [0, {(upper - lower) / 2}), got {margin}")
+        dt = torch.get_default_dtype()
+        a = torch.as_tensor(channel.a, dtype=dt).reshape(-1, 1)  # [m, 1]
+        self.j, self.kappa, self.margin = int(channel.j), float(channel.kappa), float(margin)
+        self.lower, self.upper = float(lower), float(upper)
+        self.register_buffer("a", a, persistent=False)
+        self.register_buffer("a_pinv", (a / (a * a).sum()).T.contiguous(), persistent=False)
+        self.sat = sat
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        xj = x[:, self.j : self.j + 1]  # [B, 1]
+        d = u @ self.a  # [B, 1]
+        k = 1.0 / self.kappa
+        lo = (self.lower + self.margin - xj) * k
+        hi = (self.upper - self.margin - xj) * k
+        e = lo + torch.relu(d - lo)
+        d2 = hi - torch.relu(hi - e)
+        return self.sat(u + (d2 - d) @ self.a_pinv)
+
+
+def rate_guard(system: Any, state: str, margin: float, clamp: str = "relu") -> RateGuard:
+    """A :class:`RateGuard` on ``system``'s ``state`` (its rate channel and domain limits)."""
+    ch = system.rate_channel(state)
+    lo = float(system.domain_lower.reshape(-1)[ch.j])
+    up = float(system.domain_upper.reshape(-1)[ch.j])
+    return RateGuard(ch, lo, up, margin, Saturation(system.u_lower, system.u_upper, clamp))
+
+
 # --------------------------------------------------------------------------------------
 # controllers
 # --------------------------------------------------------------------------------------
 class Controller(nn.Module):
-    """``u = sat(net(x) - net(x*) + u*)``: ``x: [B, n] -> u: [B, m]``, ``pi(x*) = u*``."""
+    """``u = sat(net(x) - net(x*) + u*)``: ``x: [B, n] -> u: [B, m]``, ``pi(x*) = u*``;
+    with a ``guard`` (:class:`RateGuard`), ``u = guard(x, sat(...))``."""
 
     def __init__(
         self,
@@ -167,6 +217,7 @@ class Controller(nn.Module):
         u_lower: Any,
         u_upper: Any,
         clamp: str = "relu",
+        guard: RateGuard | None = None,
     ):
         super().__init__()
         self.net = net
@@ -178,9 +229,11 @@ class Controller(nn.Module):
             "u_eq", torch.as_tensor(u_eq, dtype=dt).reshape(1, -1), persistent=False
         )
         self.sat = Saturation(u_lower, u_upper, clamp)
+        self.guard = guard
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.sat(self.net(x) - self.net(self.x_eq) + self.u_eq)
+        u = self.sat(self.net(x) - self.net(self.x_eq) + self.u_eq)
+        return u if self.guard is None else self.guard(x, u)
 
 
 class LinearController(nn.Module):

@@ -228,9 +228,20 @@ def _build_controller(spec: Any, system: System, where: str) -> nn.Module:
         )
     if c.type == "linear":
         return nets.linear_controller_from_state_dict(c.state_dict, system, c.clamp)
-    return nets.controller_from_state_dict(
+    ctrl = nets.controller_from_state_dict(
         c.state_dict, system, c.hidden, c.activation, c.negative_slope, c.clamp
     )
+    if c.guard is not None:
+        g = c.guard
+        ch = system.rate_channel(g.state, where=f"{where}: controller.guard.state")
+        half = float(system.domain_upper[ch.j] - system.domain_lower[ch.j]) / 2
+        if not g.margin < half:
+            raise SpecError(
+                f"must be below half of {g.state}'s range ({half:g}), got {g.margin:g}",
+                where=f"{where}: controller.guard.margin",
+            )
+        ctrl.guard = nets.rate_guard(system, g.state, g.margin, c.clamp)
+    return ctrl
 
 
 def _build_lyapunov(spec: Any, system: System, where: str) -> nn.Module:

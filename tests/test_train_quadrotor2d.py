@@ -149,6 +149,25 @@ def test_unknown_clip_state_is_one_line_exit_2(tmp_path, capsys):
     assert not (tmp_path / "m").exists()
 
 
+def test_guard_margin_writes_a_guarded_spec(tmp_path):
+    tool = _tool()
+    args = ["--steps", "1", "--quiet", "--guard-margin", "0.03"]
+    args += ["--models", str(tmp_path / "m"), "--spec", str(tmp_path / "q.yaml")]
+    assert tool.main(args) == 0
+    p = problem_from_spec(load_spec(tmp_path / "q.yaml").model)
+    assert p.controller.guard is not None and p.controller.guard.margin == pytest.approx(0.03)
+
+
+def test_guard_margin_outside_the_range_is_one_line_exit_2(tmp_path, capsys):
+    tool = _tool()
+    with pytest.raises(SystemExit) as e:
+        tool.main(["--guard-margin", "3.5", "--models", str(tmp_path / "m")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "--guard-margin: expected a margin in [0, 3)" in err[-1]
+    assert not (tmp_path / "m").exists()
+
+
 def test_face_start_share_outside_0_1_is_one_line_exit_2(tmp_path, capsys):
     tool = _tool()
     with pytest.raises(SystemExit) as e:

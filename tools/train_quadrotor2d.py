@@ -191,6 +191,8 @@ class Trainer:
             add_clip_units(
                 self.controller, self.system, K, j, (4 + 2 * k, 5 + 2 * k), args.clip_margin
             )
+        if args.guard_margin is not None:  # theta_dot's next value held inside X by the guard
+            self.controller.guard = nets.rate_guard(self.system, "theta_dot", args.guard_margin)
         self.V = nets.QuadraticLyapunov.from_matrix(P.numpy(), self.system.x_eq, eps=0.0)
         self.V.eps.fill_(1e-3 * float(torch.linalg.eigvalsh(P).min()))
         if init is not None:  # a trained pair instead of the LQR reference
@@ -378,7 +380,10 @@ def command_line(a: argparse.Namespace) -> str:
     return " ".join(["python tools/train_quadrotor2d.py", *parts])
 
 
-def spec_text(M: int, rho: float, hidden: int, note: str, command: str) -> str:
+def spec_text(
+    M: int, rho: float, hidden: int, note: str, command: str, guard: float | None = None
+) -> str:
+    g = "" if guard is None else f", guard: {{state: theta_dot, margin: {guard}}}"
     return (
         f"# 2D quadrotor, trained pair (M = {M}): controller one hidden layer of {hidden} "
         "(LeakyReLU), V = x^T P x.\n"
@@ -387,7 +392,7 @@ def spec_text(M: int, rho: float, hidden: int, note: str, command: str) -> str:
         "task: verify\n"
         "system: {name: quadrotor2d}\n"
         f"controller: {{state_dict: ../models/quadrotor2d_M{M}/controller.pt, hidden: [{hidden}], "
-        "activation: leaky_relu}\n"
+        f"activation: leaky_relu{g}}}\n"
         f"lyapunov: {{type: quadratic, state_dict: ../models/quadrotor2d_M{M}/lyapunov.pt}}\n"
         f"condition: {{M: {M}, sigma: {SIGMA[M]}, alpha: 0.001, origin_box: 0.01, tolerance: 0.0}}\n"
         f"rho: {rho}\n"
@@ -412,6 +417,12 @@ def parser() -> argparse.ArgumentParser:
         help="state names whose next value the free units start clipping into X (e.g. theta_dot)",
     )
     ap.add_argument("--clip-margin", type=float, default=0.1)
+    ap.add_argument(
+        "--guard-margin",
+        type=float,
+        default=None,
+        help="add a theta_dot rate guard (nets.RateGuard) holding theta_dot+ this far inside X",
+    )
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--lr-decay", type=float, default=0.7, help="x lr every --lr-decay-every")
     ap.add_argument("--lr-decay-every", type=int, default=1000)
@@ -521,6 +532,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--clip: unknown state {bad[0]!r}; expected one of {', '.join(names)}")
     if not 0.0 <= a.attack_face_starts <= 1.0:
         ap.error(f"--attack-face-starts: expected a share in [0, 1], got {a.attack_face_starts}")
+    if a.guard_margin is not None and not 0 <= a.guard_margin < 3.0:
+        ap.error(
+            f"--guard-margin: expected a margin in [0, 3) (theta_dot's half range), got {a.guard_margin}"
+        )
     init, lyapunov = load_starts(ap, a)
     torch.set_num_threads(a.threads)
     trainer = Trainer(a, init, lyapunov)
@@ -533,7 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "train.json").write_text(json.dumps(meta, indent=1))
     spec = a.spec or REPO / "specs" / f"quadrotor2d_M{a.M}.yaml"
     note = f"seed {a.seed}, {a.steps} steps, {best['train_seconds']:.0f} s"
-    text = spec_text(a.M, a.rho, a.hidden, note, command_line(a))
+    text = spec_text(a.M, a.rho, a.hidden, note, command_line(a), a.guard_margin)
     if a.models is not None:  # the spec points at the models written here
         text = text.replace(f"../models/quadrotor2d_M{a.M}", str(out.resolve()))
     spec.write_text(text)

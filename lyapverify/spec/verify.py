@@ -108,6 +108,15 @@ class SystemSpec(StrictModel):
         return system_class(self.name)(self.params)
 
 
+class GuardSpec(StrictModel):
+    """``{state: theta_dot, margin: 0.03}``: a :class:`lyapverify.nets.RateGuard` after the
+    saturation, holding that rate state's next value ``margin`` inside X's limits (systems
+    with a rate channel only: the quadrotor's theta_dot)."""
+
+    state: str
+    margin: NonNegativeFloat = 0.0
+
+
 class ControllerSpec(StrictModel):
     """``onnx`` (x -> u), or ``state_dict`` of a :class:`lyapverify.nets.Controller` /
     ``LinearController`` (``type: mlp | linear``), or an inline gain ``K`` [m, n]."""
@@ -120,10 +129,13 @@ class ControllerSpec(StrictModel):
     activation: Literal["relu", "leaky_relu", "tanh"] = "leaky_relu"
     negative_slope: FiniteFloat = 0.01
     clamp: Literal["relu", "clip"] = "relu"
+    guard: GuardSpec | None = None  # state_dict of an mlp only
 
     @model_validator(mode="after")
     def _check(self) -> ControllerSpec:
         _exactly_one(self, ("onnx", "state_dict", "K"))
+        if self.guard is not None and (self.state_dict is None or self.type != "mlp"):
+            raise field_error("guard", "only for a state_dict controller of type mlp")
         if self.hidden is not None and any(h < 1 for h in self.hidden):
             raise field_error("hidden", "widths must be positive")
         return self

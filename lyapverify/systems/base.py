@@ -8,12 +8,23 @@ and bounded by the bound engine. Built-in systems use explicit Euler with ``dt``
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
 from lyapverify.errors import SpecError
+
+
+@dataclass(frozen=True)
+class RateChannel:
+    """``x+_j = x_j + kappa (a . u)`` for every state and control: ``j`` the state's index,
+    ``a: [m]`` the combination of controls that drives it."""
+
+    j: int
+    kappa: float
+    a: tuple[float, ...]
 
 
 class System(nn.Module):
@@ -49,6 +60,14 @@ class System(nn.Module):
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``x: [B, n]``, ``u: [B, m]`` -> ``x_next: [B, n]``."""
         raise NotImplementedError
+
+    def rate_channel(self, state: str, *, where: str = "controller.guard.state") -> RateChannel:
+        """The control channel of ``state`` when its step is ``x+_j = x_j + kappa (a . u)``
+        exactly (a rate state driven by one combination of the controls); systems that have
+        one override this. Used by :class:`lyapverify.nets.RateGuard`."""
+        raise SpecError(
+            f"system {self.name!r} has no rate channel for state {state!r}", where=where
+        )
 
     # -- common -------------------------------------------------------------------------
     @property

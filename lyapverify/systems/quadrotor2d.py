@@ -20,7 +20,8 @@ from typing import Any
 
 import torch
 
-from lyapverify.systems.base import System
+from lyapverify.errors import SpecError
+from lyapverify.systems.base import RateChannel, System
 
 
 class Quadrotor2D(System):
@@ -56,6 +57,15 @@ class Quadrotor2D(System):
             domain_lower=[-pm, -pm, -tm, -vm, -vm, -om],
             domain_upper=[pm, pm, tm, vm, vm, om],
         )
+
+    def rate_channel(self, state: str, *, where: str = "controller.guard.state") -> RateChannel:
+        """theta_dot: ``theta_dot+ = theta_dot + dt (l / I) (u1 - u2)``."""
+        if state != "theta_dot":
+            raise SpecError(
+                f"system {self.name!r} has a rate channel for theta_dot only, not {state!r}",
+                where=where,
+            )
+        return RateChannel(5, self._dt * self._l / self._I, (1.0, -1.0))
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``x: [B, 6]``, ``u: [B, 2]`` -> ``x_next: [B, 6]``."""
