@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from lyapverify.errors import ModelError
+from lyapverify.errors import ModelError, SpecError
 
 ACTIVATIONS = ("relu", "leaky_relu", "tanh")
 CLAMP_FORMS = ("relu", "clip")
@@ -194,11 +194,23 @@ class RateGuard(nn.Module):
         return self.sat(u + (d2 - d) @ self.a_pinv)
 
 
-def rate_guard(system: Any, state: str, margin: float, clamp: str = "relu") -> RateGuard:
-    """A :class:`RateGuard` on ``system``'s ``state`` (its rate channel and domain limits)."""
-    ch = system.rate_channel(state)
+def rate_guard(
+    system: Any,
+    state: str,
+    margin: float,
+    clamp: str = "relu",
+    where: str = "controller.guard",
+) -> RateGuard:
+    """A :class:`RateGuard` on ``system``'s ``state`` (its rate channel and domain limits);
+    an unknown channel or a margin of half the range or more is a ``SpecError`` at ``where``."""
+    ch = system.rate_channel(state, where=f"{where}.state")
     lo = float(system.domain_lower.reshape(-1)[ch.j])
     up = float(system.domain_upper.reshape(-1)[ch.j])
+    if not 0 <= margin < (up - lo) / 2:
+        raise SpecError(
+            f"must be in [0, {(up - lo) / 2:g}) (half of {state}'s range), got {margin:g}",
+            where=f"{where}.margin",
+        )
     return RateGuard(ch, lo, up, margin, Saturation(system.u_lower, system.u_upper, clamp))
 
 

@@ -233,14 +233,9 @@ def _build_controller(spec: Any, system: System, where: str) -> nn.Module:
     )
     if c.guard is not None:
         g = c.guard
-        ch = system.rate_channel(g.state, where=f"{where}: controller.guard.state")
-        half = float(system.domain_upper[ch.j] - system.domain_lower[ch.j]) / 2
-        if not g.margin < half:
-            raise SpecError(
-                f"must be below half of {g.state}'s range ({half:g}), got {g.margin:g}",
-                where=f"{where}: controller.guard.margin",
-            )
-        ctrl.guard = nets.rate_guard(system, g.state, g.margin, c.clamp)
+        ctrl.guard = nets.rate_guard(
+            system, g.state, g.margin, c.clamp, f"{where}: controller.guard"
+        )
     return ctrl
 
 

@@ -451,6 +451,7 @@ def _check_local_loss(syn) -> None:
         ({"rho": {"growth": 0.9}}, "rho.growth"),
         ({"domain": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}}, "domain.lower"),
         ({"bogus": 1}, "bogus"),
+        ({"controller": {"hidden": [4, 4], "guard": {"state": "x0"}}}, "controller.guard.state"),
         ({"train": {"size": {"target": 1.5}}}, "train.size.target"),
         ({"train": {"local": {"radius": [4.0, 1.0]}}}, "train.local.radius"),
         ({"train": {"local": {"mode": "vertices"}}}, "train.local.mode"),
@@ -467,6 +468,22 @@ def test_bad_spec_inputs_name_the_field(tmp_path, over, field):
     msg = str(err.value)
     assert "\n" not in msg
     assert msg.startswith(f"s.yaml: {field}"), msg
+
+
+def test_guard_in_a_synthesize_spec_is_built_and_checked(tmp_path):
+    from lyapverify.synthesis.runner import build
+
+    d = _linear_spec(tmp_path)
+    d["system"] = {"name": "quadrotor2d"}
+    d["condition"] = {"M": 1, "alpha": 0.001, "origin_box": 0.01}
+    d["controller"] = {"hidden": [8], "guard": {"state": "theta_dot", "margin": 0.05}}
+    d["certified"] = {"batch_boxes": 32, "init_box_size": 0.5, "split": {"max_boxes": 2000}}
+    syn = build(_spec(d, tmp_path), seed=0)
+    assert syn.controller.guard is not None and syn.controller.guard.margin == 0.05
+    d["controller"]["guard"]["margin"] = 3.0  # half of theta_dot's range
+    with pytest.raises(SpecError) as err:
+        validate_spec(d, where="s.yaml", base_dir=tmp_path)
+    assert str(err.value).startswith("s.yaml: controller.guard.margin"), str(err.value)
 
 
 def test_spec_requires_output_and_builtin_system(tmp_path):

@@ -37,6 +37,7 @@ from typing import Any, Literal
 
 from pydantic import Field, PrivateAttr, ValidationInfo, field_validator, model_validator
 
+from lyapverify.errors import SpecError
 from lyapverify.spec.common import (
     Domain,
     FiniteFloat,
@@ -47,7 +48,7 @@ from lyapverify.spec.common import (
     StrictModel,
     field_error,
 )
-from lyapverify.spec.verify import ConditionSpec, RoaSpec, SystemSpec, VerifierSpec
+from lyapverify.spec.verify import ConditionSpec, GuardSpec, RoaSpec, SystemSpec, VerifierSpec
 
 
 def _positive_int(v: int) -> int:
@@ -63,6 +64,9 @@ class ControllerArch(StrictModel):
     activation: Literal["relu", "leaky_relu", "tanh"] = "leaky_relu"
     negative_slope: FiniteFloat = 0.01
     clamp: Literal["relu", "clip"] = "relu"
+    guard: GuardSpec | None = (
+        None  # lyapverify.nets.RateGuard, e.g. {state: theta_dot, margin: 0.03}
+    )
 
     @field_validator("hidden")
     @classmethod
@@ -414,6 +418,14 @@ class SynthesizeSpec(StrictModel):
                     "controller.hidden",
                     f"lqr initialisation needs widths >= 2 m = {2 * int(system.m)}, got {hidden}",
                 )
+        if self.controller.guard is not None:  # the rate channel and margin, before any work
+            from lyapverify.nets import rate_guard
+
+            g = self.controller.guard
+            try:
+                rate_guard(system, g.state, g.margin)
+            except SpecError as e:  # re-raised as the field's error of this spec
+                raise field_error(e.where or "controller.guard", e.message) from None
         need = {"linear": "quadratic", "vertices": "neural"}.get(self.train.local.mode)
         if need is not None and self.lyapunov_type != need:
             raise field_error(

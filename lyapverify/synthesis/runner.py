@@ -35,6 +35,7 @@ from typing import Any
 
 import torch
 
+from lyapverify import nets
 from lyapverify.errors import UserError
 from lyapverify.problem import VerificationProblem
 from lyapverify.report import format_table, jsonable
@@ -67,6 +68,15 @@ def build(spec: Any, seed: int, device: str = "cpu", progress: bool = False) -> 
             spec.controller.negative_slope,
             spec.controller.clamp,
         )
+        if spec.controller.guard is not None:  # exported inside controller.onnx
+            gd = spec.controller.guard
+            controller.guard = nets.rate_guard(
+                system,
+                gd.state,
+                gd.margin,
+                spec.controller.clamp,
+                f"{spec.spec_file}: controller.guard",
+            )
         lyapunov = build_lyapunov(
             system,
             spec.lyapunov_type,
