@@ -159,17 +159,22 @@ class RateGuard(nn.Module):
     For a state with ``x+_j = x_j + kappa d``, ``d = a . u`` (:class:`RateChannel`), the part
     of ``u`` along ``a`` is clamped to ``d' in [lo, hi]``, ``lo = (lower_j + margin - x_j) /
     kappa``, ``hi = (upper_j - margin - x_j) / kappa``, so that ``x+_j`` lies in ``[lower_j +
-    margin, upper_j - margin]``; then ``u' = sat(u + a (d' - d) / |a|^2)``. Inside the shrunk
-    limits ``lo <= 0 <= hi``, so d moves towards 0 and (for the quadrotor's ``a = (1, -1)``) u
-    stays in its box; the final ``sat`` covers the margin band. The clamp is written with
-    ReLUs, ``e = lo + relu(d - lo)``, ``d' = hi - relu(hi - e)``, so the bound engine needs
-    no new operator. ``x: [B, n]``, ``u: [B, m]`` -> ``[B, m]``.
+    margin, upper_j - margin]``: ``u' = u + a (d' - d) / |a|^2``. The clamp is written with
+    ReLUs, ``e = lo + relu(d - lo)``, ``d' = hi - relu(hi - e)``, so the bound engine needs no
+    new operator. ``x: [B, n]``, ``u: [B, m]`` -> ``[B, m]``.
 
-    The verifier proves the condition for the controller as a whole; the guard only removes
-    one way for it to fail (a rate overshoot out of X), it is not assumed by any bound.
+    Where ``|x_j|`` is inside the shrunk limits, ``lo <= 0 <= hi`` and d only moves towards 0;
+    in the band within ``margin`` of a limit d may cross 0 by at most ``margin / kappa``. For
+    the quadrotor's ``a = (1, -1)`` and equal rotor limits, the first keeps u in its box and the
+    second moves each control by at most :attr:`slack`; :meth:`Controller.set_guard` therefore
+    saturates ``slack`` inside the limits, and u' stays within them with no second saturation
+    (which would cost the bound engine the exact ``d'`` of the rate's margin rows).
+
+    The verifier proves the condition for the guarded controller as a whole; no bound assumes
+    that the guard works.
     """
 
-    def __init__(self, channel: Any, lower: float, upper: float, margin: float, sat: nn.Module):
+    def __init__(self, channel: Any, lower: float, upper: float, margin: float):
         super().__init__()
         if not channel.kappa > 0:
             raise ValueError(f"rate channel kappa must be positive, got {channel.kappa}")
@@ -181,7 +186,14 @@ class RateGuard(nn.Module):
         self.lower, self.upper = float(lower), float(upper)
         self.register_buffer("a", a, persistent=False)
         self.register_buffer("a_pinv", (a / (a * a).sum()).T.contiguous(), persistent=False)
-        self.sat = sat
+
+    @property
+    def slack(self) -> list[float]:
+        """``[m]``: the most a control moves past the clamp's target in the margin band,
+        ``|a_i| margin / (kappa |a|^2)``."""
+        a = [float(v) for v in self.a.reshape(-1)]
+        norm2 = sum(v * v for v in a)
+        return [abs(v) * self.margin / (self.kappa * norm2) for v in a]
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         xj = x[:, self.j : self.j + 1]  # [B, 1]
@@ -191,15 +203,11 @@ class RateGuard(nn.Module):
         hi = (self.upper - self.margin - xj) * k
         e = lo + torch.relu(d - lo)
         d2 = hi - torch.relu(hi - e)
-        return self.sat(u + (d2 - d) @ self.a_pinv)
+        return u + (d2 - d) @ self.a_pinv
 
 
 def rate_guard(
-    system: Any,
-    state: str,
-    margin: float,
-    clamp: str = "relu",
-    where: str = "controller.guard",
+    system: Any, state: str, margin: float, where: str = "controller.guard"
 ) -> RateGuard:
     """A :class:`RateGuard` on ``system``'s ``state`` (its rate channel and domain limits);
     an unknown channel or a margin of half the range or more is a ``SpecError`` at ``where``."""
@@ -211,7 +219,7 @@ def rate_guard(
             f"must be in [0, {(up - lo) / 2:g}) (half of {state}'s range), got {margin:g}",
             where=f"{where}.margin",
         )
-    return RateGuard(ch, lo, up, margin, Saturation(system.u_lower, system.u_upper, clamp))
+    return RateGuard(ch, lo, up, margin)
 
 
 # --------------------------------------------------------------------------------------
@@ -240,8 +248,23 @@ class Controller(nn.Module):
         self.register_buffer(
             "u_eq", torch.as_tensor(u_eq, dtype=dt).reshape(1, -1), persistent=False
         )
-        self.sat = Saturation(u_lower, u_upper, clamp)
+        self.register_buffer(
+            "u_lower", torch.as_tensor(u_lower, dtype=dt).reshape(-1), persistent=False
+        )
+        self.register_buffer(
+            "u_upper", torch.as_tensor(u_upper, dtype=dt).reshape(-1), persistent=False
+        )
+        self.clamp = clamp
+        self.set_guard(guard)
+
+    def set_guard(self, guard: RateGuard | None) -> None:
+        """Attach a :class:`RateGuard` (``None``: remove it); the saturation then holds u
+        ``guard.slack`` inside its limits, so that the guarded u stays within them."""
         self.guard = guard
+        s = torch.zeros_like(self.u_lower)
+        if guard is not None:
+            s = torch.as_tensor(guard.slack, dtype=s.dtype, device=s.device)
+        self.sat = Saturation(self.u_lower + s, self.u_upper - s, self.clamp).to(s.device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         u = self.sat(self.net(x) - self.net(self.x_eq) + self.u_eq)

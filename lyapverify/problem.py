@@ -233,9 +233,7 @@ def _build_controller(spec: Any, system: System, where: str) -> nn.Module:
     )
     if c.guard is not None:
         g = c.guard
-        ctrl.guard = nets.rate_guard(
-            system, g.state, g.margin, c.clamp, f"{where}: controller.guard"
-        )
+        ctrl.set_guard(nets.rate_guard(system, g.state, g.margin, f"{where}: controller.guard"))
     return ctrl
 
 

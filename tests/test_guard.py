@@ -32,7 +32,7 @@ def _wild_controller(seed=0, guard=True):
         for p in ctrl.net.parameters():
             p.mul_(6.0)
     if guard:
-        ctrl.guard = nets.rate_guard(s, "theta_dot", MARGIN)
+        ctrl.set_guard(nets.rate_guard(s, "theta_dot", MARGIN))
     return s, ctrl
 
 
@@ -71,8 +71,13 @@ def test_guard_holds_theta_dot_inside_and_the_controls_in_their_box():
     inner = x[:, 5].abs() <= W
     assert bool((w[inner].abs() <= W + 1e-4).all())
     assert bool((w.abs() <= 3.0 + 1e-4).all())  # the margin band too
-    kept = w0.abs() <= W - 1e-3  # where the plain controller stays inside: untouched
-    assert bool(kept.any()) and torch.allclose(u[kept], u0[kept], atol=1e-5)
+    band = x[:, 5].abs() > W  # theta_dot within the margin of X's face
+    assert int(band.sum()) > 100
+    # where the plain controller stays inside: untouched, up to the saturation's slack
+    kept = w0.abs() <= W - 1e-3
+    slack = max(guarded.guard.slack)
+    assert 0 < slack < 0.01
+    assert bool(kept.any()) and bool(((u[kept] - u0[kept]).abs() <= slack + 1e-5).all())
     assert torch.allclose(u_eq, s.u_eq.reshape(1, -1), atol=0, rtol=0)  # pi(x*) = u*
 
 

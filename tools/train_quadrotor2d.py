@@ -192,7 +192,8 @@ class Trainer:
                 self.controller, self.system, K, j, (4 + 2 * k, 5 + 2 * k), args.clip_margin
             )
         if args.guard_margin is not None:  # theta_dot's next value held inside X by the guard
-            self.controller.guard = nets.rate_guard(self.system, "theta_dot", args.guard_margin)
+            guard = nets.rate_guard(self.system, "theta_dot", args.guard_margin)
+            self.controller.set_guard(guard)
         self.V = nets.QuadraticLyapunov.from_matrix(P.numpy(), self.system.x_eq, eps=0.0)
         self.V.eps.fill_(1e-3 * float(torch.linalg.eigvalsh(P).min()))
         if init is not None:  # a trained pair instead of the LQR reference

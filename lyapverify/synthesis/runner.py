@@ -70,13 +70,8 @@ def build(spec: Any, seed: int, device: str = "cpu", progress: bool = False) -> 
         )
         if spec.controller.guard is not None:  # exported inside controller.onnx
             gd = spec.controller.guard
-            controller.guard = nets.rate_guard(
-                system,
-                gd.state,
-                gd.margin,
-                spec.controller.clamp,
-                f"{spec.spec_file}: controller.guard",
-            )
+            where = f"{spec.spec_file}: controller.guard"
+            controller.set_guard(nets.rate_guard(system, gd.state, gd.margin, where))
         lyapunov = build_lyapunov(
             system,
             spec.lyapunov_type,
