@@ -264,7 +264,7 @@ class Controller(nn.Module):
         s = torch.zeros_like(self.u_lower)
         if guard is not None:
             s = torch.as_tensor(guard.slack, dtype=s.dtype, device=s.device)
-        self.sat = Saturation(self.u_lower + s, self.u_upper - s, self.clamp).to(s.device)
+        self.sat = Saturation(self.u_lower + s, self.u_upper - s, self.clamp).to(s.device, s.dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         u = self.sat(self.net(x) - self.net(self.x_eq) + self.u_eq)

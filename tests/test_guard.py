@@ -81,6 +81,18 @@ def test_guard_holds_theta_dot_inside_and_the_controls_in_their_box():
     assert torch.allclose(u_eq, s.u_eq.reshape(1, -1), atol=0, rtol=0)  # pi(x*) = u*
 
 
+def test_guard_attached_to_a_float64_controller_keeps_its_dtype():
+    s, ctrl = _wild_controller(guard=False)
+    ctrl = ctrl.double()
+    ctrl.set_guard(nets.rate_guard(s, "theta_dot", MARGIN).double())
+    x = _uniform(s, 64, dtype=torch.float64)
+    with torch.no_grad():
+        u = ctrl(x)
+    assert u.dtype == torch.float64 and ctrl.sat.lower.dtype == torch.float64
+    ctrl.set_guard(None)  # removed again: the plain saturation limits
+    assert torch.equal(ctrl.sat.lower, s.u_lower.double())
+
+
 def test_guarded_controller_exports_and_matches_onnxruntime(tmp_path):
     s, ctrl = _wild_controller()
     path = to_onnx(ctrl.eval(), torch.zeros(1, s.n), tmp_path / "controller.onnx")
@@ -150,7 +162,12 @@ def _spec(tmp_path, guard: str, controller: str | None = None) -> str:
         ("{state: theta_dot, margin: 3.5}", None, "controller.guard.margin"),
         ("{state: theta_dot, margin: -1}", None, "controller.guard.margin"),
         ("{state: theta_dot, gap: 1}", None, "controller.guard"),
-        ("", "{K: [[0,0,0,0,0,0],[0,0,0,0,0,0]], guard: {state: theta_dot}}", "guard"),
+        ("{state: theta_dot}", None, "controller.guard.margin"),
+        (
+            "",
+            "{K: [[0,0,0,0,0,0],[0,0,0,0,0,0]], guard: {state: theta_dot, margin: 0.1}}",
+            "controller.guard",
+        ),
     ],
 )
 def test_bad_guard_is_one_line_exit_2(tmp_path, capsys, guard, controller, field):

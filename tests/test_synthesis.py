@@ -451,7 +451,10 @@ def _check_local_loss(syn) -> None:
         ({"rho": {"growth": 0.9}}, "rho.growth"),
         ({"domain": {"lower": [-1, -1, -1], "upper": [1, 1, 1]}}, "domain.lower"),
         ({"bogus": 1}, "bogus"),
-        ({"controller": {"hidden": [4, 4], "guard": {"state": "x0"}}}, "controller.guard.state"),
+        (
+            {"controller": {"hidden": [4, 4], "guard": {"state": "x0", "margin": 0.1}}},
+            "controller.guard.state",
+        ),
         ({"train": {"size": {"target": 1.5}}}, "train.size.target"),
         ({"train": {"local": {"radius": [4.0, 1.0]}}}, "train.local.radius"),
         ({"train": {"local": {"mode": "vertices"}}}, "train.local.mode"),

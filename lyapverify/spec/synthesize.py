@@ -64,9 +64,8 @@ class ControllerArch(StrictModel):
     activation: Literal["relu", "leaky_relu", "tanh"] = "leaky_relu"
     negative_slope: FiniteFloat = 0.01
     clamp: Literal["relu", "clip"] = "relu"
-    guard: GuardSpec | None = (
-        None  # lyapverify.nets.RateGuard, e.g. {state: theta_dot, margin: 0.03}
-    )
+    # lyapverify.nets.RateGuard, e.g. {state: theta_dot, margin: 0.03}
+    guard: GuardSpec | None = None
 
     @field_validator("hidden")
     @classmethod

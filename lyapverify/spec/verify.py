@@ -114,7 +114,7 @@ class GuardSpec(StrictModel):
     with a rate channel only: the quadrotor's theta_dot)."""
 
     state: str
-    margin: NonNegativeFloat = 0.0
+    margin: NonNegativeFloat
 
 
 class ControllerSpec(StrictModel):
