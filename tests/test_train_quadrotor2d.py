@@ -139,13 +139,25 @@ def test_face_level_is_the_exit_qp_minimum(seed):
     assert np.isclose(got, want, rtol=1e-4, atol=1e-7), (got, want)
 
 
-def test_unknown_clip_state_is_one_line_exit_2(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "flag,value,message",
+    [
+        ("--clip", "theta_dott", "--clip: unknown state 'theta_dott'"),
+        ("--guard-margin", "3.5", "--guard-margin: expected a margin in [0, 3)"),
+        (
+            "--attack-face-starts",
+            "1.5",
+            "--attack-face-starts: expected a share in [0, 1], got 1.5",
+        ),
+    ],
+)
+def test_bad_flag_is_one_line_exit_2_before_any_work(tmp_path, capsys, flag, value, message):
     tool = _tool()
     with pytest.raises(SystemExit) as e:
-        tool.main(["--clip", "theta_dott", "--models", str(tmp_path / "m")])
+        tool.main([flag, value, "--models", str(tmp_path / "m")])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert "--clip: unknown state 'theta_dott'" in err[-1]
+    assert message in err[-1]
     assert not (tmp_path / "m").exists()
 
 
@@ -158,24 +170,8 @@ def test_guard_margin_writes_a_guarded_spec(tmp_path):
     assert p.controller.guard is not None and p.controller.guard.margin == pytest.approx(0.03)
 
 
-def test_guard_margin_outside_the_range_is_one_line_exit_2(tmp_path, capsys):
+def test_find_counterexamples_rejects_a_face_share_outside_0_1():
     tool = _tool()
-    with pytest.raises(SystemExit) as e:
-        tool.main(["--guard-margin", "3.5", "--models", str(tmp_path / "m")])
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert "--guard-margin: expected a margin in [0, 3)" in err[-1]
-    assert not (tmp_path / "m").exists()
-
-
-def test_face_start_share_outside_0_1_is_one_line_exit_2(tmp_path, capsys):
-    tool = _tool()
-    with pytest.raises(SystemExit) as e:
-        tool.main(["--attack-face-starts", "1.5", "--models", str(tmp_path / "m")])
-    assert e.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert "--attack-face-starts: expected a share in [0, 1], got 1.5" in err[-1]
-    assert not (tmp_path / "m").exists()
     system = system_class("quadrotor2d")({})
     _, tr = _trainer()
     cond = tool.UnrolledCondition(system, tr.controller, tr.V, 1, [1.0], 0.001, tr.lo, tr.up)
