@@ -7,7 +7,7 @@
 # `lyapverify batch <this spec> --workers 2 --split always`, 2040 s on the 2 cores, 9.73 M domains): 80.81 ± 0.28 of 2714.
 # Without the guard (stop 19/20): verified at 0.89 (71.36, 4640 s), falsified at 0.92 (x_{k+1} leaves X
 # through theta_dot = 3 at V = 0.91995; the guard removes that exit). With the guard a PGD search
-# restricted to theta ~ 0.8, z_dot ~ -1.2, theta_dot ~ -2.9 finds a decrease failure at V = 0.9685.
+# restricted to theta ~ +-0.8, z_dot ~ -1.2, theta_dot ~ -+2.9 finds a decrease failure at V = 0.9665.
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../models/quadrotor2d_M3/controller.pt, hidden: [8], activation: leaky_relu, guard: {state: theta_dot, margin: 0.03}}
