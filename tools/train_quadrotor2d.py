@@ -31,6 +31,9 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   controller and V; ``--lyapunov FILE`` replaces V, ``--lyapunov-scale c`` starts from c V),
   e.g. an M = 3 run from the certified M = 1 pair; ``--freeze-lyapunov`` trains the controller
   alone for that V.
+- **guard**: ``--guard-margin m`` puts the theta_dot rate guard (``nets.RateGuard``) on the
+  controller for training and into the written spec; the guard of an ``--init`` spec is not
+  carried over without it.
 - **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give a sampled
   clean level, capped by the face levels and lowered by the verifier's own attack
   (:meth:`Trainer.attacked_level`); the pair with the largest volume below min(clean level,
