@@ -1,8 +1,9 @@
 """PGD falsifier for the M-step condition (eq:verifier_condition).
 
 - :func:`find_counterexamples`: batched projected gradient ascent on
-  :func:`lyapverify.unroll.violation` from uniform starts in X minus the origin box;
-  cheap enough for every training epoch.
+  :func:`relative_violation` from uniform starts in X minus the origin box, then finer
+  rounds around the best points (:func:`refine_starts`); cheap enough for every training
+  epoch.
 - :func:`attack_boxes`: a few PGD steps inside each of a batch of boxes (for BaB).
 - :func:`recheck_by_simulation`: re-simulate candidate points in float64 with the plain
   system / controller / V (not the exported graph) and confirm the violation.
@@ -17,6 +18,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -143,17 +145,19 @@ def _pgd(
     hole: float,
     center: torch.Tensor,
     frozen: torch.Tensor | None = None,
+    score: Callable[[torch.Tensor, float], torch.Tensor] = violation,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Ascend ``violation`` from ``x: [B, n]``, clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``);
-    coordinates where ``frozen: [B, n]`` (bool) is set keep their start value.
+    """Ascend ``score`` (default :func:`~lyapverify.unroll.violation`) from ``x: [B, n]``,
+    clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``); coordinates where ``frozen: [B, n]``
+    (bool) is set keep their start value.
 
-    Returns the best point of each start, its violation and outputs. Step sizes decay
+    Returns the best point of each start, its score and outputs. Step sizes decay
     geometrically from ``step0`` to ``step0 / 100``.
     """
     best_x = x.detach().clone()
     with torch.no_grad():
         best_y = cond(best_x)
-    best_v = violation(best_y, tol)
+    best_v = score(best_y, tol)
     m = torch.zeros_like(x)
     v2 = torch.zeros_like(x)
     decay = (0.01) ** (1.0 / max(steps - 1, 1))
@@ -161,7 +165,7 @@ def _pgd(
         xg = x.detach().requires_grad_(True)
         with torch.enable_grad():
             y = cond(xg)
-            v = violation(y, tol)
+            v = score(y, tol)
             (grad,) = torch.autograd.grad(v.sum(), xg)
         grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
         if frozen is not None:
@@ -184,7 +188,7 @@ def _pgd(
             x = torch.minimum(torch.maximum(project_out_of_hole(x, center, hole), lo), up)
     with torch.no_grad():
         y = cond(x)
-        v = violation(y, tol)
+        v = score(y, tol)
         better = v > best_v
         best_v = torch.where(better, v, best_v)
         best_x = torch.where(better[:, None], x, best_x)
@@ -196,6 +200,52 @@ def _default(value: Any, problem: Any, attr: str, fallback: Any) -> Any:
     if value is not None:
         return value
     return getattr(problem, attr) if problem is not None else fallback
+
+
+def relative_violation(rho: float) -> Callable[[torch.Tensor, float], torch.Tensor]:
+    """The search score of :func:`find_counterexamples` at a finite level ``rho``: ``y -> [B]``,
+    ``min(max((F - tol) / V, exits), (rho - V) / rho)`` with ``V = y[:, -1] + rho``.
+
+    It has the sign of :func:`~lyapverify.unroll.violation` wherever ``V > 0`` (outside x*),
+    but F is measured relative to V: the plain gap ``F - tol`` tends to 0 at x*, so that
+    ascent on it drifts towards the origin box instead of towards a pocket where the decrease
+    fails at a level near ``rho``.
+    """
+
+    def score(y: torch.Tensor, tol: float) -> torch.Tensor:
+        V = (y[:, -1] + rho).clamp_min(1e-12)
+        dec = (-float(tol) - y[:, 0]) / V
+        exits = (-float(tol) - y[:, 1:-1]).max(dim=1).values
+        return torch.minimum(torch.maximum(dec, exits), -y[:, -1] / rho)
+
+    return score
+
+
+def refine_starts(
+    x: torch.Tensor,
+    s: torch.Tensor,
+    k: int,
+    copies: int,
+    lo: torch.Tensor,
+    up: torch.Tensor,
+    g: torch.Generator,
+    cells: int = 4,
+) -> torch.Tensor:
+    """``[<= k * copies, n]`` starts around the best points of ``x: [B, n]`` by score
+    ``s: [B]``: the best point of each cell of a grid with ``cells`` parts per axis of
+    ``[lo, up]``, the ``k`` best such points, each repeated ``copies`` times and moved
+    uniformly by up to 2 % of the half widths per axis. One point per cell keeps the
+    starts from crowding on one local maximum (many searches end on the same face of X)."""
+    cell = ((x - lo) / (up - lo) * cells).floor().clamp(0, cells - 1).long()  # [B, n]
+    order = torch.argsort(s, descending=True)
+    _, group = torch.unique(cell[order], dim=0, return_inverse=True)  # [B]: cell of each
+    ranks = torch.arange(order.numel(), device=x.device)
+    first = torch.full((int(group.max()) + 1,), order.numel(), device=x.device, dtype=torch.long)
+    first = first.scatter_reduce(0, group, ranks, reduce="amin")  # best rank per cell
+    best = order[torch.sort(first).values]  # one point per cell, best first
+    top = x[best[: max(int(k), 1)]].repeat(int(copies), 1)
+    noise = 2 * torch.rand(top.shape, generator=g, device=x.device, dtype=x.dtype) - 1
+    return top + 0.01 * (up - lo) * noise
 
 
 def find_counterexamples(
@@ -215,23 +265,42 @@ def find_counterexamples(
     rho: float | None = None,
     max_return: int | None = None,
     face_starts: float = 0.125,
+    refine: float = 0.125,
+    refine_rounds: int = 4,
+    relative: bool = True,
 ) -> Counterexamples:
     """States violating eq:verifier_condition, found by PGD, worst first.
 
     ``target``: a :class:`~lyapverify.problem.VerificationProblem` or an
     :class:`~lyapverify.unroll.UnrolledCondition`. ``lower``/``upper`` (``[n]``) default to
     the condition's domain; ``tol`` and ``origin_box`` to the problem's (0 for a bare
-    condition); ``rho`` overrides the problem's / condition's level. Starts are uniform in
-    the box minus the open origin box; ``restarts`` rounds of ``n_starts`` each;
-    ``method`` is ``"sign"`` (sign gradient) or ``"adam"``; ``step_size="auto"`` is 1/8
-    of each box width, decaying to 1/800; a ``face_starts`` share of the starts lies on the
-    faces of the box (:func:`onto_faces`). The result holds only points with violation > 0
-    in the condition's dtype; confirm them with :func:`recheck_by_simulation`.
+    condition); ``rho`` overrides the problem's / condition's level.
+
+    Each of ``restarts`` rounds runs two phases:
+
+    - *search*: ``n_starts`` uniform starts in the box minus the open origin box, a
+      ``face_starts`` share of them on the faces of the box (:func:`onto_faces`);
+      ``method`` is ``"sign"`` (sign gradient) or ``"adam"``; ``step_size="auto"`` is 1/8
+      of each box width, decaying to 1/800. At a finite level and with ``relative`` the
+      score is :func:`relative_violation`, else :func:`~lyapverify.unroll.violation`.
+    - *refine*, ``refine_rounds`` times: a ``refine`` share of ``n_starts`` more starts,
+      8 copies each of the best points of the previous phase (one per cell of a 4-part
+      grid), moved by up to 2 % of the box's half widths, with steps 1/8 of the search's
+      (:func:`refine_starts`). The failures of trained pairs can sit in pockets
+      that a coarse step jumps over; the search's best points lie next to them.
+
+    The result holds only points with violation > 0 in the condition's dtype (the plain
+    :func:`~lyapverify.unroll.violation`, also in ``best_violation``); confirm them with
+    :func:`recheck_by_simulation`.
     """
     if method not in ("sign", "adam"):
         raise ValueError(f"method must be 'sign' or 'adam', got {method!r}")
     if not 0.0 <= float(face_starts) <= 1.0:
         raise ValueError(f"face_starts must be a share in [0, 1], got {face_starts!r}")
+    if not float(refine) >= 0.0:
+        raise ValueError(f"refine must be a share >= 0 of n_starts, got {refine!r}")
+    if int(refine_rounds) < 0:
+        raise ValueError(f"refine_rounds must be >= 0, got {refine_rounds!r}")
     t0 = time.perf_counter()
     cond, problem = _as_condition(target, rho)
     if device is not None and torch.device(device) != cond.lower.device:
@@ -243,21 +312,38 @@ def find_counterexamples(
     hole = float(_default(origin_box, problem, "origin_box", 0.0))
     center = cond.x_eq.to(dev, dtype)
     step0 = (up - lo) / 8.0 if step_size == "auto" else torch.full_like(lo, float(step_size))
+    level = float(cond.rho.reshape(-1)[0])
+    use_rel = relative and math.isfinite(level) and level > 0
+    score = relative_violation(level) if use_rel else violation
+    n_refine = int(round(float(refine) * int(n_starts)))
+    copies = 8
     g = _gen(seed, dev)
     xs, vs, ys = [], [], []
     best = -math.inf
+
+    def run(x0: torch.Tensor, step: torch.Tensor, frozen: torch.Tensor | None):
+        bx, bs, by = _pgd(
+            cond, x0, lo, up, int(steps), step, tol, method, hole, center, frozen, score
+        )
+        bv = violation(by, tol)
+        xs.append(bx[bv > 0])
+        vs.append(bv[bv > 0])
+        ys.append(by[bv > 0])
+        return bx, bs, float(bv.max())
+
     for _ in range(int(restarts)):
         x0 = sample_region(int(n_starts), lo, up, hole, center, g)
         k = int(round(float(face_starts) * x0.shape[0]))
         frozen = torch.zeros_like(x0, dtype=torch.bool)
         if k > 0:  # off the hole already: the hole lies inside X, a face point is outside it
             x0[:k], frozen[:k] = onto_faces(x0[:k], lo, up, g)
-        bx, bv, by = _pgd(cond, x0, lo, up, int(steps), step0, tol, method, hole, center, frozen)
-        best = max(best, float(bv.max()))
-        keep = bv > 0
-        xs.append(bx[keep])
-        vs.append(bv[keep])
-        ys.append(by[keep])
+        bx, bs, bv = run(x0, step0, frozen)
+        best = max(best, bv)
+        for _ in range(int(refine_rounds) if n_refine > 0 else 0):
+            x1 = refine_starts(bx, bs, -(-n_refine // copies), copies, lo, up, g)
+            x1 = torch.minimum(torch.maximum(project_out_of_hole(x1, center, hole), lo), up)
+            bx, bs, bv = run(x1, step0 / 8.0, None)
+            best = max(best, bv)
     x, v, y = torch.cat(xs), torch.cat(vs), torch.cat(ys)
     order = torch.argsort(v, descending=True)
     if max_return is not None:

@@ -316,3 +316,73 @@ def test_face_starts_find_the_exit_sliver_on_a_face():
     assert first is not None and "leaves the domain" in first["reason"]
     assert face <= first["V"] < 1.02 * face
     assert len(find_counterexamples(p.with_rho(0.98 * face), seed=0)) == 0
+
+
+def test_relative_score_has_the_sign_of_the_violation():
+    """``relative_violation`` only rescales: wherever V > 0 it is positive exactly where the
+    plain violation is, so searching on it finds the same counterexamples."""
+    from lyapverify.attack import relative_violation
+    from lyapverify.unroll import violation
+
+    g = torch.Generator().manual_seed(0)
+    rho = 0.7
+    y = torch.randn(4096, 8, generator=g, dtype=torch.float64) * 0.3
+    y[:, -1] = (
+        torch.rand(4096, generator=g, dtype=torch.float64) * 1.4 + 1e-3 - rho
+    )  # V in (0, 1.4]
+    for tol in (0.0, 0.05):
+        plain, rel = violation(y, tol), relative_violation(rho)(y, tol)
+        assert torch.equal(plain > 0, rel > 0)
+        assert torch.equal(plain < 0, rel < 0)
+
+
+def test_refine_starts_one_per_cell_near_the_best():
+    """The refinement keeps the best point of each grid cell, best cells first, and moves
+    copies of it by at most 2 % of the half widths."""
+    from lyapverify.attack import refine_starts
+
+    lo, up = torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0])
+    # three points in one cell (the best has score 3), one in another (score 1)
+    x = torch.tensor([[0.1, 0.1], [0.2, 0.3], [0.15, 0.2], [-0.9, -1.9]])
+    s = torch.tensor([1.5, 3.0, 2.0, 1.0])
+    out = refine_starts(x, s, k=2, copies=5, lo=lo, up=up, g=torch.Generator().manual_seed(0))
+    assert out.shape == (10, 2)
+    centres = torch.stack([x[1], x[3]]).repeat(5, 1)  # best first, one per cell
+    assert ((out - centres).abs() <= 0.01 * (up - lo) + 1e-7).all()
+    one = refine_starts(x, s, k=1, copies=3, lo=lo, up=up, g=torch.Generator().manual_seed(0))
+    assert ((one - x[1]).abs() <= 0.01 * (up - lo) + 1e-7).all()
+
+
+def test_refine_rejects_bad_shares():
+    p = _problem(rho=1.0)
+    with pytest.raises(ValueError, match="refine"):
+        find_counterexamples(p, refine=-0.5)
+    with pytest.raises(ValueError, match="refine_rounds"):
+        find_counterexamples(p, refine_rounds=-1)
+
+
+@pytest.fixture(scope="module")
+def quadrotor_M3():
+    """The shipped quadrotor M = 3 pair (guarded): proven at rho 0.94, with a decrease
+    failure in a small pocket (theta ~ +-0.8, z_dot ~ -1.2, theta_dot ~ -+2.93) at V ~ 0.964."""
+    from pathlib import Path
+
+    from lyapverify.problem import problem_from_spec
+    from lyapverify.spec import load_spec
+
+    path = Path(__file__).resolve().parents[1] / "specs" / "quadrotor2d_M3.yaml"
+    return problem_from_spec(load_spec(path).model, base_dir=path.parent)
+
+
+def test_refined_search_finds_the_quadrotor_pocket(quadrotor_M3):
+    """At rho 0.98 the shipped M = 3 pair fails in a pocket that the search phase alone
+    misses (the plain score drifts to the origin box; coarse steps jump over the pocket).
+    The refined search finds it, and float64 re-simulation confirms a decrease failure."""
+    p = quadrotor_M3.with_rho(0.98)
+    ce = find_counterexamples(p, n_starts=16384, steps=100, seed=1)
+    assert len(ce) > 0
+    first = recheck_by_simulation(p, ce.x[:64]).first()
+    assert first is not None and "decrease fails" in first["reason"]
+    assert 0.94 < first["V"] < 0.98  # above the proven level, below the probe
+    coarse = find_counterexamples(p, n_starts=16384, steps=100, seed=1, refine=0.0)
+    assert len(coarse) == 0

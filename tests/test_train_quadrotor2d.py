@@ -149,6 +149,7 @@ def test_face_level_is_the_exit_qp_minimum(seed):
             "1.5",
             "--attack-face-starts: expected a share in [0, 1], got 1.5",
         ),
+        ("--attack-starts", "0", "--attack-starts: expected a positive count, got 0"),
     ],
 )
 def test_bad_flag_is_one_line_exit_2_before_any_work(tmp_path, capsys, flag, value, message):
@@ -191,8 +192,13 @@ def test_attacked_level_finds_the_verifier_attack_violations_below_a_level():
     tool, tr = _trainer("--level", "exact")
     with torch.no_grad():
         tr.V.R.mul_(0.3)  # V / 11: the proven level 1 becomes ~0.09, violations below 10
+    assert len(tr.buffer) == 0
     got = tr.attacked_level(10.0)
     assert got < 10.0
+    assert len(tr.buffer) > 0  # the attack's counterexamples join the training data D
+    with torch.no_grad():
+        V0, F, e = tr.terms(tr.buffer, 0.001)
+    assert bool((((F > 0) | (e > 0)) & (V0 < 10.0)).all())
     cond = tool.UnrolledCondition(
         tr.system, tr.controller, tr.V, 1, [1.0], 0.001, tr.lo, tr.up, rho=got * 1.001
     )
@@ -296,3 +302,34 @@ def test_bad_start_is_one_line_exit_2(tmp_path, capsys, monkeypatch, args, messa
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1]
     assert not (tmp_path / "m").exists()
+
+
+def test_pocket_boxes_are_the_pocket_and_its_mirror_inside_X():
+    """``--pocket-boxes`` adds two boxes to the selection attack: theta, z_dot, theta_dot
+    confined to POCKETS (theta and theta_dot negated in the mirror), the rest all of X."""
+    tool, plain = _trainer()
+    assert plain.attack_boxes() == [None]
+    _, tr = _trainer("--pocket-boxes")
+    boxes = tr.attack_boxes()
+    assert boxes[0] is None and len(boxes) == 3
+    (lo1, up1), (lo2, up2) = boxes[1], boxes[2]
+    for lo, up in boxes[1:]:
+        assert bool((lo >= tr.lo).all() and (up <= tr.up).all() and (lo < up).all())
+    for j in range(6):
+        if j not in tool.POCKETS:
+            assert lo1[j] == tr.lo[j] and up2[j] == tr.up[j]
+    assert (float(lo1[2]), float(up1[2])) == pytest.approx((0.5, 1.1))
+    assert (float(lo2[2]), float(up2[2])) == pytest.approx((-1.1, -0.5))
+    assert (float(lo2[4]), float(up2[4])) == pytest.approx((-2.0, -0.5))  # z_dot not mirrored
+    assert (float(lo2[5]), float(up2[5])) == pytest.approx((2.5, 3.0))
+
+
+def test_command_line_writes_flags_as_typed():
+    """The spec's comment replays the run: a store_true flag is written bare, others with
+    their value, defaults left out."""
+    tool = _tool()
+    a = tool.parser().parse_args(["--M", "2", "--pocket-boxes", "--clip", "theta_dot"])
+    line = tool.command_line(a)
+    assert "--M 2" in line and "--pocket-boxes" in line
+    assert "--pocket-boxes True" not in line and "--clip" not in line  # theta_dot is the default
+    assert tool.parser().parse_args(line.split()[2:]).pocket_boxes is True

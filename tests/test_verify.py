@@ -440,8 +440,8 @@ def test_rho_search_goes_below_a_level_the_frontier_cap_leaves_undecided():
     kw = dict(
         rho="auto",
         timeout=120,
-        pgd_starts=512,
-        pgd_steps=20,
+        pgd_starts=4096,  # a falsified level close enough that the first probe is not false
+        pgd_steps=50,
         presplit=64,
         min_frontier=256,
         sample_check=2000,

@@ -5,7 +5,8 @@ Prints seconds per call for 4,096 starts x 50 sign-gradient steps (the defaults)
 thread, float32, on: the Appendix F networks (controller 2-8-8-8-1, V = |phi(x) - phi(0)| +
 ||(eps I + R^T R) x||_1 with phi 2-16-16-8-1, untrained, seeded) for M = 1 and M = 3, and the
 LQR reference pair of ``specs/pendulum_lqr_M3.yaml`` (M = 3). Median of ``--repeat`` calls after
-one warm-up call.
+one warm-up call, for the default call and for the search phase alone (``relative=False,
+refine=0``, the attack before stop 22), with their ratio.
 
 usage: python tools/bench_attack.py [--repeat 5] [--device cpu|cuda] [--starts 4096] [--steps 50]
 """
@@ -49,15 +50,18 @@ def appendix_f_problem(M: int) -> VerificationProblem:
     )
 
 
-def timed(problem, device, starts, steps, repeat) -> tuple[float, int]:
+BASELINE = {"relative": False, "refine": 0.0}  # the search phase alone (before stop 22)
+
+
+def timed(problem, device, starts, steps, repeat, **kw) -> tuple[float, int]:
     p = problem.to(device)
-    find_counterexamples(p, n_starts=starts, steps=steps, seed=0)  # warm-up
+    find_counterexamples(p, n_starts=starts, steps=steps, seed=0, **kw)  # warm-up
     if device == "cuda":
         torch.cuda.synchronize()
     ts, k = [], 0
     for r in range(repeat):
         t0 = time.perf_counter()
-        ce = find_counterexamples(p, n_starts=starts, steps=steps, seed=r + 1)
+        ce = find_counterexamples(p, n_starts=starts, steps=steps, seed=r + 1, **kw)
         if device == "cuda":
             torch.cuda.synchronize()
         ts.append(time.perf_counter() - t0)
@@ -85,8 +89,12 @@ def main(argv=None) -> int:
         f"torch threads {torch.get_num_threads()}, median of {args.repeat}"
     )
     for name, prob in rows:
+        base, kb = timed(prob, args.device, args.starts, args.steps, args.repeat, **BASELINE)
         sec, k = timed(prob, args.device, args.starts, args.steps, args.repeat)
-        print(f"  {name:45s} {sec * 1000:8.1f} ms/call   ({k} counterexamples in the last call)")
+        print(
+            f"  {name:45s} {sec * 1000:8.1f} ms/call ({k} counterexamples in the last call); "
+            f"search phase alone {base * 1000:.1f} ms ({kb}), ratio {sec / base:.2f}"
+        )
     return 0
 
 

@@ -36,8 +36,10 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   carried over without it.
 - **selection**: every 100 steps, 400k uniform states and a 16384-start PGD give a sampled
   clean level, capped by the face levels and lowered by the verifier's own attack
-  (:meth:`Trainer.attacked_level`); the pair with the largest volume below min(clean level,
-  1) is kept, and ``lambda`` follows that level.
+  (:meth:`Trainer.attacked_level`: ``--attack-starts`` x ``--attack-steps``, and with
+  ``--pocket-boxes`` also inside the boxes of ``POCKETS``, where the trained pairs fail
+  first; its counterexamples join the buffer); the pair with the largest volume below
+  min(clean level, 1) is kept, and ``lambda`` follows that level.
 
 Seeded and single-threaded by default, so a run repeats exactly on the same machine.
 
@@ -75,6 +77,11 @@ from lyapverify.systems import system_class  # noqa: E402
 from lyapverify.unroll import UnrolledCondition  # noqa: E402
 
 SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Remark 6.3)
+# Where every trained pair since stop 12 failed first (docs/synthesis.md): theta ~ 0.8,
+# z_dot ~ -1.2, theta_dot ~ -2.9, and its mirror (theta, theta_dot negated); state index ->
+# range, the other coordinates over all of X. A search over X misses these pockets.
+POCKETS = {2: (0.5, 1.1), 4: (-2.0, -0.5), 5: (-3.0, -2.5)}
+MIRRORED = (2, 5)
 VOLUME_X = 1.5 * 1.5 * math.pi * 8 * 8 * 6  # |X| of the quadrotor, ~2714.3
 
 
@@ -295,29 +302,52 @@ class Trainer:
         vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
         return clean, vol
 
+    def attack_boxes(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+        """The boxes the selection attack searches: X itself (``None``), and with
+        ``--pocket-boxes`` the two mirror boxes of :data:`POCKETS`."""
+        boxes: list = [None]
+        if self.a.pocket_boxes:
+            for sign in (1.0, -1.0):
+                lo, up = self.lo.clone(), self.up.clone()
+                for j, (a, b) in POCKETS.items():
+                    if j in MIRRORED and sign < 0:
+                        a, b = -b, -a
+                    lo[j], up[j] = a, b
+                boxes.append((lo, up))
+        return boxes
+
     def attacked_level(self, level: float, rounds: int = 2) -> float:
         """``level`` lowered to the smallest V of the verifier's own attack
-        (:func:`lyapverify.attack.find_counterexamples`, 4096 starts x 50 steps, a share
-        ``--attack-face-starts`` of them on X's faces, as the verifier runs it before its
-        search) at that level, ``rounds`` times."""
+        (:func:`lyapverify.attack.find_counterexamples`, ``--attack-starts`` x
+        ``--attack-steps``, default 4096 x 50 as the verifier runs it before its search, a
+        share ``--attack-face-starts`` of them on X's faces) at that level, over X and the
+        boxes of :meth:`attack_boxes`, ``rounds`` times; its counterexamples join the
+        buffer."""
         cond = UnrolledCondition(
             self.system, self.controller, self.V, self.M, self.sigma, 0.001, self.lo, self.up
         )
         for r in range(rounds):
             if not math.isfinite(level):
                 break
-            ce = find_counterexamples(
-                cond,
-                rho=level,
-                origin_box=0.01,
-                seed=r,
-                n_starts=4096,
-                face_starts=self.a.attack_face_starts,
-            )
-            if len(ce) == 0:
+            found = []
+            for box in self.attack_boxes():
+                ce = find_counterexamples(
+                    cond,
+                    *(box or (None, None)),
+                    rho=level,
+                    origin_box=0.01,
+                    seed=r,
+                    n_starts=self.a.attack_starts,
+                    steps=self.a.attack_steps,
+                    face_starts=self.a.attack_face_starts,
+                )
+                found.append(ce.x[:1024].float())
+            x = torch.cat(found)
+            if len(x) == 0:
                 break
+            self.buffer = torch.cat([self.buffer, x])[-60000:]  # into D
             with torch.no_grad():
-                level = min(level, float(self.V(ce.x)[:, 0].min()))
+                level = min(level, float(self.V(x)[:, 0].min()))
         return level
 
     def train(self) -> dict:
@@ -380,7 +410,12 @@ def command_line(a: argparse.Namespace) -> str:
         if k in ("models", "spec", "quiet") or v == ref[k]:
             continue
         flag = "--" + k.replace("_", "-")
-        parts.append(f"{flag} {' '.join(map(str, v))}" if isinstance(v, list) else f"{flag} {v}")
+        if isinstance(v, bool):  # a store_true flag: its name alone
+            parts.append(flag)
+        else:
+            parts.append(
+                f"{flag} {' '.join(map(str, v))}" if isinstance(v, list) else f"{flag} {v}"
+            )
     return " ".join(["python tools/train_quadrotor2d.py", *parts])
 
 
@@ -452,6 +487,15 @@ def parser() -> argparse.ArgumentParser:
         choices=("top", "spread"),
         default="spread",
         help="PGD level per start: 1 + delta, or uniform in [0.3, 1 + delta]",
+    )
+    ap.add_argument(
+        "--attack-starts", type=int, default=4096, help="starts of the selection attack"
+    )
+    ap.add_argument("--attack-steps", type=int, default=50, help="steps of the selection attack")
+    ap.add_argument(
+        "--pocket-boxes",
+        action="store_true",
+        help="the selection attack also searches the POCKETS boxes (their violators join D)",
     )
     ap.add_argument(
         "--attack-face-starts",
@@ -536,6 +580,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--clip: unknown state {bad[0]!r}; expected one of {', '.join(names)}")
     if not 0.0 <= a.attack_face_starts <= 1.0:
         ap.error(f"--attack-face-starts: expected a share in [0, 1], got {a.attack_face_starts}")
+    for flag, v in (("--attack-starts", a.attack_starts), ("--attack-steps", a.attack_steps)):
+        if v < 1:
+            ap.error(f"{flag}: expected a positive count, got {v}")
     if a.guard_margin is not None and not 0 <= a.guard_margin < 3.0:
         ap.error(
             f"--guard-margin: expected a margin in [0, 3) (theta_dot's half range), got {a.guard_margin}"
