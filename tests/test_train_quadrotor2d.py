@@ -308,9 +308,9 @@ def test_pocket_boxes_are_the_pocket_and_its_mirror_inside_X():
     """``--pocket-boxes`` adds two boxes to the selection attack: theta, z_dot, theta_dot
     confined to POCKETS (theta and theta_dot negated in the mirror), the rest all of X."""
     tool, plain = _trainer()
-    assert plain.attack_boxes() == [None]
+    assert plain.selection_boxes() == [None]
     _, tr = _trainer("--pocket-boxes")
-    boxes = tr.attack_boxes()
+    boxes = tr.selection_boxes()
     assert boxes[0] is None and len(boxes) == 3
     (lo1, up1), (lo2, up2) = boxes[1], boxes[2]
     for lo, up in boxes[1:]:

@@ -302,7 +302,7 @@ class Trainer:
         vol = float((V0[:n] < min(clean, 1.0)).float().mean()) * VOLUME_X
         return clean, vol
 
-    def attack_boxes(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
+    def selection_boxes(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
         """The boxes the selection attack searches: X itself (``None``), and with
         ``--pocket-boxes`` the two mirror boxes of :data:`POCKETS`."""
         boxes: list = [None]
@@ -321,7 +321,7 @@ class Trainer:
         (:func:`lyapverify.attack.find_counterexamples`, ``--attack-starts`` x
         ``--attack-steps``, default 4096 x 50 as the verifier runs it before its search, a
         share ``--attack-face-starts`` of them on X's faces) at that level, over X and the
-        boxes of :meth:`attack_boxes`, ``rounds`` times; its counterexamples join the
+        boxes of :meth:`selection_boxes`, ``rounds`` times; its counterexamples join the
         buffer."""
         cond = UnrolledCondition(
             self.system, self.controller, self.V, self.M, self.sigma, 0.001, self.lo, self.up
@@ -330,7 +330,7 @@ class Trainer:
             if not math.isfinite(level):
                 break
             found = []
-            for box in self.attack_boxes():
+            for box in self.selection_boxes():
                 ce = find_counterexamples(
                     cond,
                     *(box or (None, None)),
