@@ -260,14 +260,33 @@ def test_reciprocal_of_interval_containing_zero_is_unbounded_not_nan():
     assert torch.allclose(r.lb[0, 1:], torch.tensor([0.5, 1 / 3.0]), atol=1e-5)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known unsound (stop 22): IBP and CROWN put the upper bound of this softmax output "
-    "3.4e-4 below its value at the box corner x = (-0.25, -0.5); not fixed yet",
-)
 def test_softmax_upper_bound_at_the_corner_found_by_hypothesis():
     """The box a random draw of test_operator_containment found in stop 22's CI: row 1 of
-    c = (1.75, 0.5), w = (0, 1.5), i.e. x0 in [-3.25, -0.25], x1 = -0.5 (zero width)."""
+    c = (1.75, 0.5), w = (0, 1.5), i.e. x0 in [-3.25, -0.25], x1 = -0.5 (zero width). IBP
+    summed the Exp intervals as centre +- radius; with u ~ 1.6e5 >> l ~ 2 that rounding cost
+    l in float32 and put the bound 3.4e-4 below the value at the corner."""
     c = torch.tensor([[-1.75, -0.5]])
     w = torch.tensor([[1.5, 0.0]])
     _check_all(_bg("softmax"), c - w, c + w)
+
+
+def test_ibp_sum_of_wide_exp_intervals_keeps_the_lower_endpoint():
+    """``sum_i exp(x_i)`` with ``exp(u) >> exp(l)``: the lower bound is ``sum exp(l_i)`` to float32
+    precision of that value (not of the intervals' width, which a centre +- radius sum loses)."""
+    bg = BoundedGraph(_Lambda(lambda x: torch.exp(x).sum(1, keepdim=True)), input_shapes=(3,))
+    xl = torch.tensor([[0.81493, 1.331585, 0.619979]])
+    xu = torch.tensor([[11.974287, 9.208139, 4.032927]])
+    true_lo = float(torch.exp(xl.double()).sum())
+    for method in ("ibp", "crown"):
+        lb = float(bg.bound(xl, xu, method=method).lb[0, 0])
+        assert lb <= true_lo, method
+        assert lb >= true_lo * (1 - 1e-5), (method, lb, true_lo)
+
+
+class _Lambda(torch.nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x):
+        return self.fn(x)

@@ -35,6 +35,15 @@ def _concretize(A: torch.Tensor, c: torch.Tensor, r: torch.Tensor) -> torch.Tens
     )
 
 
+def _concretize_lu(A: torch.Tensor, l: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """min over ``[l, u]`` of ``A h`` from the endpoints (``A+ l + A- u``; no centre-radius
+    cancellation): ``A: [B|1, R, d]``, ``l, u: [B, d]`` -> ``[B, R]``."""
+    Ap, An = A.clamp(min=0), A.clamp(max=0)
+    if A.shape[0] == 1:
+        return l @ Ap[0].transpose(0, 1) + u @ An[0].transpose(0, 1)
+    return (torch.bmm(Ap, l.unsqueeze(-1)) + torch.bmm(An, u.unsqueeze(-1))).squeeze(-1)
+
+
 def tighten(l, u, ol, ou, nan: bool = True):
     """Intersect [l, u] with [ol, ou]; ties keep (l, u) (and their gradients). ``nan``: also
     replace NaN entries of (l, u) (only plans with unbounded atoms can produce them)."""
@@ -127,7 +136,7 @@ class Propagation:
         self.best = best
         self.frozen = frozen  # slot bounds to reuse as they are (alpha with frozen intermediates)
         K = len(plan.atoms) - 1
-        self.atom_cr: list = [(self.c0, self.r0)] + [None] * K
+        self.atom_lu: list = [(xl, xu)] + [None] * K  # per atom: its interval
         self.bnds: list = [None] * (K + 1)  # per atom: list of (l, u) [B, d] for its inputs
         self.ctx: list = [None] * (K + 1)  # same, unsqueezed to [B, 1, d]
         self.lines: list = [None] * (K + 1)  # CROWN's lines per atom ([B, 1, d])
@@ -137,29 +146,34 @@ class Propagation:
 
     # -- IBP of an expression --------------------------------------------------------------
     def ibp_expr(self, e):
-        c = None
-        r = None
+        """Interval ``(lo, hi)`` of ``e`` from the atom intervals' endpoints (``[B, d]`` each):
+        ``lo = sum_j l_j W+ + u_j W-``, ``hi = sum_j u_j W+ + l_j W-``. Not centre +- radius:
+        that form rounds relative to the interval's width, and an atom such as exp on a wide
+        input has ``u >> l``, so ``c - r`` lost ``l`` in float32 (a 3 % error in a softmax
+        bound, found by test_operator_containment)."""
+        lo = None
+        hi = None
         unb = None
-        for j, WT in e.WT.items():
-            cj, rj = self.atom_cr[j]
+        for j, P in e.WposT.items():
+            lj, uj = self.atom_lu[j]
             if self.plan.has_inf:
                 # unbounded entries (e.g. 1/z with 0 in [l, u]) make exactly the rows that
                 # read them unbounded, instead of NaN-poisoning the whole product
-                inf = ~(torch.isfinite(cj) & torch.isfinite(rj))
+                inf = ~(torch.isfinite(lj) & torch.isfinite(uj))
                 if bool(inf.any()):
-                    cj = torch.where(inf, torch.zeros_like(cj), cj)
-                    rj = torch.where(inf, torch.zeros_like(rj), rj)
-                    hit = inf.to(cj.dtype) @ (WT != 0).to(cj.dtype)
+                    lj = torch.where(inf, torch.zeros_like(lj), lj)
+                    uj = torch.where(inf, torch.zeros_like(uj), uj)
+                    hit = inf.to(lj.dtype) @ (e.WT[j] != 0).to(lj.dtype)
                     unb = hit > 0 if unb is None else unb | (hit > 0)
-            tc = cj @ WT
-            tr = rj @ e.WabsT[j]
-            c = tc if c is None else c + tc
-            r = tr if r is None else r + tr
-        if c is None:
+            N = e.WnegT[j]
+            tl = torch.addmm(lj @ P, uj, N)
+            th = torch.addmm(uj @ P, lj, N)
+            lo = tl if lo is None else lo + tl
+            hi = th if hi is None else hi + th
+        if lo is None:
             z = e.b.expand(self.B, -1)
             return z, z
-        c = c + e.b
-        lo, hi = c - r, c + r
+        lo, hi = lo + e.b, hi + e.b
         if unb is not None:
             lo = torch.where(unb, torch.full_like(lo, -math.inf), lo)
             hi = torch.where(unb, torch.full_like(hi, math.inf), hi)
@@ -179,7 +193,7 @@ class Propagation:
                 bnds.append((-u, -l) if e.neg else (l, u))
             self.bnds[k] = bnds
             lo, hi = atom.ibp(bnds)
-            self.atom_cr[k] = ((lo + hi) * 0.5, (hi - lo) * 0.5)
+            self.atom_lu[k] = (lo, hi)
             if self.crown:
                 if plan.has_inf:
                     fin = None
@@ -214,9 +228,9 @@ class Propagation:
             if lu is not None:
                 m = torch.maximum(lu[0].abs(), lu[1].abs())
                 parts.append(torch.where(torch.isfinite(m), m, torch.zeros_like(m)).amax(1))
-        for cr in self.atom_cr[1:]:
-            if cr is not None:
-                m = cr[0].abs() + cr[1]
+        for lu in self.atom_lu[1:]:
+            if lu is not None:
+                m = torch.maximum(lu[0].abs(), lu[1].abs())
                 parts.append(torch.where(torch.isfinite(m), m, torch.zeros_like(m)).amax(1))
         return torch.stack([p.detach() for p in parts], 1).amax(1)
 
@@ -358,16 +372,16 @@ class Propagation:
         bias0 = Cs @ out.b
         lb_ibp = bias0.expand(self.B, -1)
         for j, A in terms0.items():
-            cj, rj = self.atom_cr[j]
+            lj, uj = self.atom_lu[j]
             unb = None
             if self.plan.has_inf:
-                inf = ~(torch.isfinite(cj) & torch.isfinite(rj))
+                inf = ~(torch.isfinite(lj) & torch.isfinite(uj))
                 if bool(inf.any()):
-                    cj = torch.where(inf, torch.zeros_like(cj), cj)
-                    rj = torch.where(inf, torch.zeros_like(rj), rj)
-                    nz = (A != 0).to(cj.dtype)
-                    unb = (torch.matmul(nz, inf.to(cj.dtype).unsqueeze(-1)).squeeze(-1)) > 0
-            lb_ibp = lb_ibp + _concretize(A, cj, rj)
+                    lj = torch.where(inf, torch.zeros_like(lj), lj)
+                    uj = torch.where(inf, torch.zeros_like(uj), uj)
+                    nz = (A != 0).to(lj.dtype)
+                    unb = (torch.matmul(nz, inf.to(lj.dtype).unsqueeze(-1)).squeeze(-1)) > 0
+            lb_ibp = lb_ibp + _concretize_lu(A, lj, uj)
             if unb is not None:
                 lb_ibp = torch.where(unb, torch.full_like(lb_ibp, -math.inf), lb_ibp)
         lb_ibp = _nan_to(lb_ibp, -math.inf)

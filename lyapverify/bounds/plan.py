@@ -75,7 +75,7 @@ UNARY = {
 class Expr:
     """Affine expression ``z = sum_j terms[j] @ h_j + b``: ``terms[j]: [d, d_j]``, ``b: [d]``."""
 
-    __slots__ = ("terms", "b", "d", "slot", "neg", "WT", "WabsT", "exact", "has_bias")
+    __slots__ = ("terms", "b", "d", "slot", "neg", "WT", "WposT", "WnegT", "exact", "has_bias")
 
     def __init__(self, terms: dict, b: torch.Tensor):
         self.terms = dict(sorted(terms.items()))
@@ -86,7 +86,9 @@ class Expr:
 
     def finalize(self):
         self.WT = {j: W.transpose(0, 1).contiguous() for j, W in self.terms.items()}
-        self.WabsT = {j: W.abs().transpose(0, 1).contiguous() for j, W in self.terms.items()}
+        # W+^T, W-^T: [d_j, d], for IBP from interval endpoints (Propagation.ibp_expr)
+        self.WposT = {j: W.clamp(min=0).transpose(0, 1).contiguous() for j, W in self.terms.items()}
+        self.WnegT = {j: W.clamp(max=0).transpose(0, 1).contiguous() for j, W in self.terms.items()}
         self.exact = set(self.terms) <= {0}
         self.has_bias = True
 
