@@ -363,7 +363,7 @@ def test_refine_rejects_bad_shares():
 
 @pytest.fixture(scope="module")
 def quadrotor_M3():
-    """The shipped quadrotor M = 3 pair (guarded): proven at rho 0.94, with a decrease
+    """The shipped quadrotor M = 3 pair (guarded): proven at rho 0.955, with a decrease
     failure in a small pocket (theta ~ +-0.8, z_dot ~ -1.2, theta_dot ~ -+2.93) at V ~ 0.964."""
     from pathlib import Path
 
@@ -383,6 +383,6 @@ def test_refined_search_finds_the_quadrotor_pocket(quadrotor_M3):
     assert len(ce) > 0
     first = recheck_by_simulation(p, ce.x[:64]).first()
     assert first is not None and "decrease fails" in first["reason"]
-    assert 0.94 < first["V"] < 0.98  # above the proven level, below the probe
+    assert quadrotor_M3.rho < first["V"] < 0.98  # above the proven level, below the probe
     coarse = find_counterexamples(p, n_starts=16384, steps=100, seed=1, refine=0.0)
     assert len(coarse) == 0
