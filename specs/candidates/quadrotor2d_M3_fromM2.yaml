@@ -5,7 +5,7 @@
 # decrease failure at V = 0.965, x = (0.149, 0.047, 0.712, 0.4375, -1.375, -1.125): there the
 # rate guard holds theta_dot at -2.97 for all three steps. falsified_level (16384 x 100) had said 0.990
 # and the pocket-box search found nothing at 0.975. Below 0.965 the sampled volume (< 80) does not
-# pass the shipped M = 3 row (80.81). Report: docs/reports/candidates/quadrotor2d_M3_fromM2_rho0.975_falsified.json.
+# pass the M = 3 row of stop 21 (80.81 at 0.94; 83.71 at 0.955 since stop 23). Report: docs/reports/candidates/quadrotor2d_M3_fromM2_rho0.975_falsified.json.
 task: verify
 system: {name: quadrotor2d}
 controller: {state_dict: ../../models/candidates/quadrotor2d_M3_fromM2/controller.pt, hidden: [8], activation: leaky_relu, guard: {state: theta_dot, margin: 0.03}}
