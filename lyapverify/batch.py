@@ -10,7 +10,9 @@
   ``lyapverify run --json`` plus a ``batch`` key) and ``summary.json``; a summary table is
   printed. Rerunning with the same ``--out`` skips specs whose report is complete and whose
   spec and model files are unchanged (their fingerprint matches); a sub-domain job that was
-  interrupted resumes from its checkpoint.
+  interrupted resumes from its checkpoint. A sub-domain job that ran out of time keeps its
+  checkpoint, so a rerun with a larger ``--timeout`` goes on from its open boxes (the time
+  already spent counts against the new limit).
 - Exit code: the worst status among the specs (error 2 > falsified 1 > unknown 3 > 0).
 """
 
@@ -152,6 +154,7 @@ class SpecEntry:
     task: str
     name: str  # report stem in --out
     fingerprint: str
+    tree_fingerprint: str = ""  # the same without the time limit: what a checkpoint must match
     spec: Any = None  # the validated spec model
     rho: float | None = None  # verify: the spec's fixed level (None: auto)
     done: dict[str, Any] | None = None  # complete report found in --out (resume)
@@ -163,8 +166,11 @@ def _file_digest(path: Path, h: Any) -> None:
             h.update(chunk)
 
 
-def fingerprint(path: Path, dump: dict[str, Any], opts: BatchOptions) -> str:
-    """sha256 of the spec file, every file it names, and the options that change results."""
+def fingerprint(
+    path: Path, dump: dict[str, Any], opts: BatchOptions, *, with_timeout: bool = True
+) -> str:
+    """sha256 of the spec file, every file it names, and the options that change results
+    (``with_timeout=False``: all but the time limit, which changes no proven box)."""
     h = hashlib.sha256()
     _file_digest(path, h)
     files: list[str] = []
@@ -185,7 +191,8 @@ def fingerprint(path: Path, dump: dict[str, Any], opts: BatchOptions) -> str:
     for f in sorted(set(files)):
         h.update(f.encode())
         _file_digest(Path(f), h)
-    h.update(json.dumps([opts.device, opts.timeout, opts.seed], default=str).encode())
+    timeout = opts.timeout if with_timeout else None
+    h.update(json.dumps([opts.device, timeout, opts.seed], default=str).encode())
     return h.hexdigest()
 
 
@@ -215,6 +222,7 @@ def validate_specs(paths: Sequence[Path], opts: BatchOptions) -> list[SpecEntry]
                 task=loaded.task,
                 name="",
                 fingerprint=fingerprint(resolved, loaded.dump(), opts),
+                tree_fingerprint=fingerprint(resolved, loaded.dump(), opts, with_timeout=False),
                 spec=loaded.model,
                 rho=rho,
             )
@@ -849,7 +857,11 @@ class SubdomainJob(Job):
             self.entry.spec.model_dump(mode="json"),
             time.perf_counter() - self.t0,
         )
-        self._remove_checkpoint()
+        timed_out = self.report.get("status") == "unknown" and self.reason == "timeout"
+        if timed_out and self.undecided:  # a rerun with a larger --timeout goes on from here
+            self.save_checkpoint()
+        else:
+            self._remove_checkpoint()
 
     # -- checkpoints -------------------------------------------------------------------
     def _maybe_checkpoint(self) -> None:
@@ -862,6 +874,7 @@ class SubdomainJob(Job):
         open_chunks = [c for cs in self.outstanding.values() for c in cs] + self.undecided
         state = {
             "fingerprint": self.entry.fingerprint,
+            "tree_fingerprint": self.entry.tree_fingerprint,
             "rho": self.rho,
             "region_volume": self.region_volume,
             "proven_volume": self.proven_volume,
@@ -886,7 +899,10 @@ class SubdomainJob(Job):
             st = torch.load(self.ckpt_path, weights_only=False)
         except Exception:
             return None
-        if st.get("fingerprint") != self.entry.fingerprint or st.get("rho") != self.rho:
+        same_tree = st.get("tree_fingerprint") == self.entry.tree_fingerprint
+        if not (same_tree or st.get("fingerprint") == self.entry.fingerprint):
+            return None  # (a checkpoint of before tree_fingerprint matches the full one)
+        if st.get("rho") != self.rho:
             return None
         if not st.get("prep"):
             return None

@@ -363,14 +363,16 @@ def test_refine_rejects_bad_shares():
 
 @pytest.fixture(scope="module")
 def quadrotor_M3():
-    """The shipped quadrotor M = 3 pair (guarded): proven at rho 0.955, with a decrease
+    """The stop-23 quadrotor M = 3 pair on the dt 0.05 plant (guarded): proven at rho 0.955, with a decrease
     failure in a small pocket (theta ~ +-0.8, z_dot ~ -1.2, theta_dot ~ -+2.93) at V ~ 0.964."""
     from pathlib import Path
 
     from lyapverify.problem import problem_from_spec
     from lyapverify.spec import load_spec
 
-    path = Path(__file__).resolve().parents[1] / "specs" / "quadrotor2d_M3.yaml"
+    path = (
+        Path(__file__).resolve().parents[1] / "specs" / "candidates" / "quadrotor2d_dt005_M3.yaml"
+    )
     return problem_from_spec(load_spec(path).model, base_dir=path.parent)
 
 

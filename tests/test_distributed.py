@@ -233,6 +233,15 @@ def test_ray_subdomains_planted_violation(ray_cluster, tmp_path):
     assert res.exit_code == 1
 
 
+def _assert_resumed_to_the_end(kinds: list, rep: dict, ckpt) -> None:
+    """The rerun went on from the checkpoint (no new prepare), proved the whole region and
+    removed the checkpoint."""
+    assert "verify-prepare" not in kinds and "verify-boxes" in kinds  # resumed, not restarted
+    assert rep["status"] == "verified"
+    assert rep["bab"]["proven_volume"] == pytest.approx(rep["bab"]["region_volume"], rel=1e-9)
+    assert not ckpt.exists()
+
+
 def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
     """Ctrl-C mid-search checkpoints the open boxes; the rerun finishes the same proof."""
     monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool(1))
@@ -259,8 +268,29 @@ def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
     again: list = []
     opts.on_dispatch = lambda pool, worker, task: again.append(task.kind)
     res = run_batch([spec], opts)
-    assert "verify-prepare" not in again and "verify-boxes" in again  # resumed, not restarted
-    rep = res.reports[str(spec)]
-    assert rep["status"] == "verified"
-    assert rep["bab"]["proven_volume"] == pytest.approx(rep["bab"]["region_volume"], rel=1e-9)
-    assert not ckpt.exists()
+    _assert_resumed_to_the_end(again, res.reports[str(spec)], ckpt)
+
+
+def test_timed_out_subdomain_job_goes_on_with_a_larger_timeout(tmp_path, monkeypatch):
+    """Out of time: unknown, the open boxes stay checkpointed; a rerun with a larger
+    ``--timeout`` resumes them (no new prepare) and finishes the same proof."""
+    monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool(1))
+    spec = verify_spec(tmp_path, "ok", 5.0, extra_verifier=", quadratic: off")
+    out = tmp_path / "o"
+    first: list = []
+    opts = BatchOptions(workers=1, out=out, split="always", slice_s=0.002, progress=False)
+    opts.timeout = 0.02
+    opts.on_dispatch = lambda pool, worker, task: first.append(task.kind)
+    res = run_batch([spec], opts)
+    assert res.reports[str(spec)]["status"] == "unknown"
+    ckpt = out / "ok.subdomains.pt"
+    assert ckpt.is_file()
+    saved = torch.load(ckpt, weights_only=False)
+    assert saved["frontier"] and saved["elapsed_s"] > 0
+    # the same time limit again: the finished (unknown) report is kept, nothing runs
+    again: list = []
+    opts.on_dispatch = lambda pool, worker, task: again.append(task.kind)
+    assert run_batch([spec], opts).reports[str(spec)]["status"] == "unknown" and not again
+    opts.timeout = 120.0
+    res = run_batch([spec], opts)
+    _assert_resumed_to_the_end(again, res.reports[str(spec)], ckpt)

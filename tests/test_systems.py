@@ -92,6 +92,26 @@ def test_quadrotor_formula():
     assert s(x, u)[0].tolist() == pytest.approx(want, rel=1e-12)
 
 
+def test_quadrotor_midpoint_formula():
+    """``position_integration: midpoint`` (Yang et al.'s plant): q+ = q + dt (v + v+) / 2."""
+    s = get_system("quadrotor2d", {"dt": 0.01, "position_integration": "midpoint"}).double()
+    x = torch.tensor([[0.1, -0.2, 0.3, 0.5, -0.4, 1.0]], dtype=torch.float64)
+    u = torch.tensor([[2.0, 3.0]], dtype=torch.float64)
+    m, l, I, g, dt = 0.486, 0.25, 0.00383, 9.81, 0.01
+    acc = [-math.sin(0.3) * 5 / m, math.cos(0.3) * 5 / m - g, l / I * (2 - 3)]
+    vel = [0.5, -0.4, 1.0]
+    vel_next = [v + dt * a for v, a in zip(vel, acc, strict=True)]
+    want = [p + dt * (v + w) / 2 for p, v, w in zip([0.1, -0.2, 0.3], vel, vel_next, strict=True)]
+    assert s(x, u)[0].tolist() == pytest.approx(want + vel_next, rel=1e-12)
+
+
+def test_quadrotor_unknown_position_integration_names_the_field():
+    with pytest.raises(SpecError) as e:
+        get_system("quadrotor2d", {"position_integration": "rk4"})
+    msg = str(e.value)
+    assert "position_integration" in msg and "rk4" in msg and "\n" not in msg
+
+
 def test_parameter_override_and_unknown():
     s = get_system("pendulum", {"u_max": 0.75, "m": 0.2})
     assert s.u_upper.item() == 0.75 and s.params["m"] == 0.2

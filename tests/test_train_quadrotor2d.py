@@ -16,11 +16,17 @@ from lyapverify.problem import problem_from_spec
 from lyapverify.spec import load_spec
 from lyapverify.systems import system_class
 
-TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
+TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]  # Yang et al.'s plant
+# the stop-21..23 rows on the default plant (dt 0.05, explicit Euler), moved in stop 24
+TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_dt005_M{M}.yaml" for M in (1, 2, 3)]
 # trained pairs whose proof did not finish yet (docs/synthesis.md): the same sampled checks
 TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
 # the stop-15 M = 1 pair, the start of the shipped ones (verified, docs/reports/candidates/)
 TRAINED += [REPO / "specs" / "candidates" / "quadrotor2d_M1_base.yaml"]
+
+
+# a trained pair on the trainer's default plant (the default --lqr-spec's)
+DEFAULT_PLANT_M1 = REPO / "specs" / "candidates" / "quadrotor2d_dt005_M1.yaml"
 
 
 def _tool():
@@ -106,6 +112,30 @@ def test_trained_quadrotor_M1_spec_verifies():
         pytest.skip("spec not shipped")
     r = verify(f, roa_samples=100_000, roa_trials=1)
     assert r.status == "verified" and r.roa["volume"] > 40
+
+
+def _midpoint_lqr_spec(path):
+    """The shipped LQR reference spec on the midpoint plant (dt 0.01): a valid --lqr-spec."""
+    text = (REPO / "specs" / "quadrotor2d_lqr_M1.yaml").read_text()
+    plant = "{name: quadrotor2d, params: {dt: 0.01, position_integration: midpoint}}"
+    path.write_text(text.replace("{name: quadrotor2d}", plant))
+    return path
+
+
+def test_lqr_spec_sets_the_plant_of_training_and_of_the_written_spec(tmp_path):
+    tool = _tool()
+    ref = _midpoint_lqr_spec(tmp_path / "ref.yaml")
+    out = ["--models", str(tmp_path / "m"), "--spec", str(tmp_path / "q.yaml")]
+    assert tool.main(["--steps", "1", "--quiet", "--lqr-spec", str(ref), *out]) == 0
+    p = problem_from_spec(load_spec(tmp_path / "q.yaml").model)
+    assert p.system.params["dt"] == 0.01
+    assert p.system.params["position_integration"] == "midpoint"
+
+
+def test_midpoint_plant_has_no_uncontrolled_rows_and_no_face_term():
+    tool = _tool()
+    system = system_class("quadrotor2d")({"dt": 0.01, "position_integration": "midpoint"})
+    assert tool.uncontrolled_rows(system) == []  # q+ depends on u through v+
 
 
 def test_uncontrolled_rows_are_the_position_euler_steps():
@@ -246,7 +276,7 @@ def test_init_with_frozen_lyapunov_keeps_the_pair_V_and_trains_the_controller(tm
     """``--init SPEC --freeze-lyapunov`` starts from the spec's pair and leaves its V as it
     is; without ``--freeze-lyapunov`` V moves (the check can fail)."""
     tool = _tool()
-    f = REPO / "specs" / "quadrotor2d_M1.yaml"
+    f = DEFAULT_PLANT_M1
     p = problem_from_spec(load_spec(f).model)
     ctrl, V = _run(tool, tmp_path, "--init", str(f), "--freeze-lyapunov", "--lr", "0.01")
     assert torch.equal(V["R"], p.lyapunov.state_dict()["R"].float())
@@ -279,22 +309,33 @@ def test_lyapunov_file_replaces_V(tmp_path):
         (["--freeze-lyapunov"], "--freeze-lyapunov: needs --init or --lyapunov"),
         (["--init", "specs/pendulum_M1.yaml"], "expected a quadrotor2d pair with a quadratic V"),
         (
-            ["--init", "specs/quadrotor2d_M1.yaml", "--hidden", "16"],
+            ["--init", "specs/candidates/quadrotor2d_dt005_M1.yaml", "--hidden", "16"],
             "controller.hidden must be [16]",
         ),
         (["--init", "nope.yaml"], "--init nope.yaml"),
         (["--lyapunov", "README.md"], "--lyapunov README.md: not a quadratic V state dict"),
         (["--lyapunov-scale", "0"], "--lyapunov-scale: expected a positive factor, got 0.0"),
-        (["--init", "{tmp}/heavy.yaml"], "system.params.m differs from the trained plant's"),
+        (["--lqr-spec", "README.md"], "--lqr-spec README.md: not a quadrotor LQR reference spec"),
+        (
+            [
+                "--lqr-spec",
+                "{tmp}/midpoint.yaml",
+                "--init",
+                "specs/candidates/quadrotor2d_dt005_M1.yaml",
+            ],
+            "system.params.dt differs from the plant of --lqr-spec",
+        ),
+        (["--init", "{tmp}/heavy.yaml"], "system.params.m differs from the plant of --lqr-spec"),
     ],
 )
 def test_bad_start_is_one_line_exit_2(tmp_path, capsys, monkeypatch, args, message):
     monkeypatch.chdir(REPO)
     tool = _tool()
     # {tmp}/heavy.yaml: the shipped M = 1 pair on a plant the trainer does not train
-    text = (REPO / "specs" / "quadrotor2d_M1.yaml").read_text()
+    text = DEFAULT_PLANT_M1.read_text()
     text = text.replace("{name: quadrotor2d}", "{name: quadrotor2d, params: {m: 1.0}}")
-    (tmp_path / "heavy.yaml").write_text(text.replace("../models/", f"{REPO / 'models'}/"))
+    (tmp_path / "heavy.yaml").write_text(text.replace("../../models/", f"{REPO / 'models'}/"))
+    _midpoint_lqr_spec(tmp_path / "midpoint.yaml")
     args = [arg.format(tmp=tmp_path) for arg in args]
     with pytest.raises(SystemExit) as e:
         tool.main([*args, "--models", str(tmp_path / "m")])
@@ -333,3 +374,19 @@ def test_command_line_writes_flags_as_typed():
     assert "--M 2" in line and "--pocket-boxes" in line
     assert "--pocket-boxes True" not in line and "--clip" not in line  # theta_dot is the default
     assert tool.parser().parse_args(line.split()[2:]).pocket_boxes is True
+
+
+def test_lqr_tool_writes_the_plant_into_its_specs(tmp_path):
+    """tools/make_quadrotor2d_lqr.py --plant yang: the written spec verifies on Yang et al.'s
+    benchmark plant (dt 0.01, midpoint positions), the default one on the default plant."""
+    path = REPO / "tools" / "make_quadrotor2d_lqr.py"
+    spec = importlib.util.spec_from_file_location("make_quadrotor2d_lqr", path)
+    lqr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lqr)
+    K, P = [[0.0] * 6, [0.0] * 6], torch.eye(6).tolist()
+    for plant, dt, mode in (("default", 0.05, "explicit_euler"), ("yang", 0.01, "midpoint")):
+        params, prefix = lqr.PLANTS[plant]
+        (tmp_path / "s.yaml").write_text(lqr.spec_text(K, P, 1, "1.0", 60, params))
+        p = problem_from_spec(load_spec(tmp_path / "s.yaml").model)
+        assert p.system.params["dt"] == dt and p.system.params["position_integration"] == mode
+        assert prefix.startswith("quadrotor2d_")

@@ -12,7 +12,13 @@ the proven level, rounded down to 4 significant digits, is written into the spec
 then run once more at that fixed level. Both runs' status, rho, BaB domains, times and ROA
 volume are printed.
 
+With ``--plant yang`` the plant is Yang et al.'s benchmark quadrotor (``dt: 0.01,
+position_integration: midpoint``, docs/verify.md), the LQR initialisation is recomputed for it,
+and the specs are ``specs/quadrotor2d_yang_lqr_M{1,2,3}.yaml``: the ``--lqr-spec`` of
+``tools/train_quadrotor2d.py`` for that plant.
+
 usage: python tools/make_quadrotor2d_lqr.py [--M 1,2,3] [--timeout 900] [--json OUT]
+                                            [--plant default|yang]
 """
 
 from __future__ import annotations
@@ -28,20 +34,33 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}
+# plant name -> (system.params, spec file prefix)
+PLANTS = {
+    "default": ({}, "quadrotor2d_lqr"),
+    "yang": ({"dt": 0.01, "position_integration": "midpoint"}, "quadrotor2d_yang_lqr"),
+}
+
+
+def system_line(params: dict) -> str:
+    if not params:
+        return "system: {name: quadrotor2d}\n"
+    inner = ", ".join(f"{k}: {v}" for k, v in params.items())
+    return f"system: {{name: quadrotor2d, params: {{{inner}}}}}\n"
 
 
 def _matrix(a) -> str:
     return "[" + ", ".join("[" + ", ".join(f"{v:.17g}" for v in row) + "]" for row in a) + "]"
 
 
-def spec_text(K, P, M: int, rho: str, timeout: float) -> str:
+def spec_text(K, P, M: int, rho: str, timeout: float, params: dict | None = None) -> str:
     return (
         f"# 2D quadrotor, LQR reference pair (M = {M}): saturated linear feedback and V = x^T P x\n"
         "# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).\n"
-        "# Written by `python tools/make_quadrotor2d_lqr.py`; proven with the exact-V bounds\n"
+        f"# Written by `python tools/make_quadrotor2d_lqr.py{' --plant yang' if params else ''}`; "
+        "proven with the exact-V bounds\n"
         "# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).\n"
         "task: verify\n"
-        "system: {name: quadrotor2d}\n"
+        f"{system_line(params or {})}"
         f"controller: {{type: linear, K: {_matrix(K)}}}\n"
         f"lyapunov: {{type: quadratic, P: {_matrix(P)}}}\n"
         f"condition: {{M: {M}, sigma: {json.dumps(SIGMA[M])}, alpha: 0.001, origin_box: 0.01, "
@@ -75,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--M", default="1,2,3")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--plant", choices=sorted(PLANTS), default="default")
     args = ap.parse_args(argv)
     import torch
 
@@ -84,13 +104,19 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    syn = build(load_spec(REPO / "specs" / "synthesize_quadrotor2d_M1.yaml").model, 0)
+    params, prefix = PLANTS[args.plant]
+    syn_spec = load_spec(REPO / "specs" / "synthesize_quadrotor2d_M1.yaml").model
+    if params:  # the same initialisation (gain search) on this plant
+        syn_spec = syn_spec.model_copy(
+            update={"system": syn_spec.system.model_copy(update={"params": params})}
+        )
+    syn = build(syn_spec, 0)
     K, P = syn.init_info["K"], syn.init_info["P"]
     print(f"LQR initialisation (gain search) in {time.perf_counter() - t0:.1f} s", flush=True)
     out = {}
     for M in (int(m) for m in args.M.split(",")):
-        path = REPO / "specs" / f"quadrotor2d_lqr_M{M}.yaml"
-        path.write_text(spec_text(K, P, M, "auto", args.timeout))
+        path = REPO / "specs" / f"{prefix}_M{M}.yaml"
+        path.write_text(spec_text(K, P, M, "auto", args.timeout, params))
         found = verify(path, progress=True)
         row = {"auto": _summary(found)}
         print(f"M={M} rho auto: {row['auto']}", flush=True)
@@ -98,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             out[M] = row
             continue
         rho = _floor4(float(found.rho))
-        path.write_text(spec_text(K, P, M, f"{rho:g}", args.timeout))
+        path.write_text(spec_text(K, P, M, f"{rho:g}", args.timeout, params))
         fixed = verify(path, progress=True)
         row["fixed"] = _summary(fixed)
         print(f"M={M} rho {rho:g}: {row['fixed']}", flush=True)

@@ -5,8 +5,10 @@ certificate by PGD falsification with an explicit volume target; write the pair 
 
 The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
 
-- **init**: the LQR reference pair of ``specs/quadrotor2d_lqr_M1.yaml`` (gain K, V = x^T P x
-  scaled so that its proven level is 1). The controller holds ``u* - K x`` in two biased
+- **init**: the LQR reference pair of ``--lqr-spec`` (default ``specs/quadrotor2d_lqr_M1.yaml``;
+  ``specs/quadrotor2d_yang_lqr_M1.yaml`` for Yang et al.'s plant): gain K, V = x^T P x scaled so
+  that its proven level is 1. That spec's ``system.params`` are the plant trained on, and are
+  written into the verify spec. The controller holds ``u* - K x`` in two biased
   LeakyReLU pairs ``(leaky(-Kx + c) - leaky(Kx + c)) / 2`` with ``c = bias * max_X |K x|``, so
   that it is exactly linear over X at the start and its kinks sit far from x*; the other 4
   units start near zero.
@@ -23,8 +25,8 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   (``x+_j = x_j + dt v_j``: x, z, theta), whose exact exit level :func:`face_level` gives in
   closed form; their violators are slivers along X's faces that PGD misses.
 - **volume**: :func:`lyapverify.synthesis.losses.size_loss` with target ``--target`` at level
-  1, weighted by ``lambda``; every 100 steps ``lambda`` grows x1.3 while the sampled condition
-  holds up to level 1 and halves when it does not.
+  1, weighted by ``lambda``; every 100 steps ``lambda`` grows x1.3 (``--lambda-growth``)
+  while the sampled condition holds up to level 1 and halves when it does not.
 - **local**: the linearisation at x* keeps a contraction rate 0.02
   (``relu(eig(C^-1 G C^-T))``, the ``train.local`` linear loss).
 - **other starts**: ``--init SPEC`` starts from a trained quadrotor pair instead (its
@@ -40,11 +42,14 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   ``--pocket-boxes`` also inside the boxes of ``POCKETS``, where the trained pairs fail
   first; its counterexamples join the buffer); the pair with the largest volume below
   min(clean level, 1) is kept, and ``lambda`` follows that level.
+  ``--select-from N`` keeps no pair before step N (a warm start's own pair can pass the sampled
+  check for another M and would be kept).
 
 Seeded and single-threaded by default, so a run repeats exactly on the same machine.
 
 usage: python tools/train_quadrotor2d.py [--M 1] [--steps 8000] [--rho 0.8] [--seed 0]
-       [--init SPEC [--lyapunov-scale C] [--freeze-lyapunov]]
+       [--lqr-spec SPEC] [--init SPEC [--lyapunov-scale C] [--freeze-lyapunov]]
+       [--select-from N] [--lambda-growth G]
        then: lyapverify run specs/quadrotor2d_M1.yaml
 """
 
@@ -188,8 +193,8 @@ class Trainer:
         self.M, self.sigma = args.M, SIGMA[args.M]
         self.g = torch.Generator().manual_seed(args.seed)
         torch.manual_seed(args.seed)
-        ref = yaml.safe_load((REPO / "specs" / "quadrotor2d_lqr_M1.yaml").read_text())
-        self.system = system_class("quadrotor2d")({})
+        ref = yaml.safe_load(args.lqr_spec.read_text())
+        self.system = system_class("quadrotor2d")(plant_params(ref))
         self.lo = self.system.domain_lower.reshape(-1).float()
         self.up = self.system.domain_upper.reshape(-1).float()
         self.hw = (self.up - self.lo) / 2
@@ -271,6 +276,8 @@ class Trainer:
         """``[J]``: for each row with ``x+_j = x_j + k x_v`` (no control), the smallest V at
         which x+_j leaves X from inside X (see :func:`face_level`). The violating states
         form a sliver along X's face that PGD rarely hits."""
+        if not self.faces:  # e.g. a midpoint position step: every row depends on u
+            return torch.full((1,), math.inf)
         Q = self.V.Q()
         h = torch.minimum(self.up, -self.lo)
         return torch.stack([face_level(Q, j, v, k, h[j]) for j, v, k in self.faces])
@@ -376,7 +383,7 @@ class Trainer:
             self.sched.step()
             if step % 100 == 0 or step == a.steps - 1:
                 clean, vol = self.evaluate()
-                lam = lam * 1.3 if clean >= 1.0 else lam / 2
+                lam = lam * a.lambda_growth if clean >= 1.0 else lam / 2
                 face = float(self.face_levels().detach().min())
                 row = {
                     "step": step,
@@ -386,7 +393,7 @@ class Trainer:
                     "seconds": time.perf_counter() - t0,
                 }
                 log.append(row)
-                if vol > best["volume"]:
+                if vol > best["volume"] and (step >= a.select_from or step == a.steps - 1):
                     best = {**row, "controller": _copy(self.controller), "lyapunov": _copy(self.V)}
                 if not a.quiet:
                     print(
@@ -419,8 +426,27 @@ def command_line(a: argparse.Namespace) -> str:
     return " ".join(["python tools/train_quadrotor2d.py", *parts])
 
 
+def plant_params(ref: dict) -> dict:
+    """The ``system.params`` of an LQR reference spec (the plant the trainer uses)."""
+    return dict((ref.get("system") or {}).get("params") or {})
+
+
+def system_line(params: dict) -> str:
+    """The spec's ``system:`` line for the plant with these (non-default) params."""
+    if not params:
+        return "system: {name: quadrotor2d}\n"
+    inner = ", ".join(f"{k}: {v}" for k, v in params.items())
+    return f"system: {{name: quadrotor2d, params: {{{inner}}}}}\n"
+
+
 def spec_text(
-    M: int, rho: float, hidden: int, note: str, command: str, guard: float | None = None
+    M: int,
+    rho: float,
+    hidden: int,
+    note: str,
+    command: str,
+    guard: float | None = None,
+    params: dict | None = None,
 ) -> str:
     g = "" if guard is None else f", guard: {{state: theta_dot, margin: {guard}}}"
     return (
@@ -429,7 +455,7 @@ def spec_text(
         f"# Written by `{command}` ({note});\n"
         "# proven with the exact-V bounds (docs/synthesis.md, 2D quadrotor).\n"
         "task: verify\n"
-        "system: {name: quadrotor2d}\n"
+        f"{system_line(params or {})}"
         f"controller: {{state_dict: ../models/quadrotor2d_M{M}/controller.pt, hidden: [{hidden}], "
         f"activation: leaky_relu{g}}}\n"
         f"lyapunov: {{type: quadratic, state_dict: ../models/quadrotor2d_M{M}/lyapunov.pt}}\n"
@@ -467,6 +493,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--lr-decay-every", type=int, default=1000)
     ap.add_argument("--target", type=float, default=0.12, help="volume target, fraction of X")
     ap.add_argument("--volume-weight", type=float, default=0.01, help="initial lambda")
+    ap.add_argument(
+        "--lambda-growth", type=float, default=1.3, help="x lambda per 100 steps while clean"
+    )
     ap.add_argument("--stability-weight", type=float, default=10.0)
     ap.add_argument("--local-weight", type=float, default=100.0)
     ap.add_argument(
@@ -527,6 +556,18 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="train the controller only, for the V of --init or --lyapunov",
     )
+    ap.add_argument(
+        "--lqr-spec",
+        type=Path,
+        default=REPO / "specs" / "quadrotor2d_lqr_M1.yaml",
+        help="the LQR reference pair (K, P, rho) that starts the run; its system.params are the plant",
+    )
+    ap.add_argument(
+        "--select-from",
+        type=int,
+        default=0,
+        help="keep no pair before this step (a warm start's own pair may pass the sampled check)",
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--models", type=Path, default=None, help="default models/quadrotor2d_M<M>")
     ap.add_argument("--spec", type=Path, default=None, help="default specs/quadrotor2d_M<M>.yaml")
@@ -542,6 +583,14 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
     if a.freeze_lyapunov and a.init is None and a.lyapunov is None:
         ap.error("--freeze-lyapunov: needs --init or --lyapunov (the V to keep)")
     init = sd = None
+    try:
+        ref = yaml.safe_load(a.lqr_spec.read_text())
+        plant = plant_params(ref)
+        system_class("quadrotor2d")(plant)
+        float(ref["rho"]), ref["controller"]["K"], ref["lyapunov"]["P"]
+    except (UserError, OSError, ValueError, TypeError, KeyError, yaml.YAMLError) as e:
+        why = (str(e).splitlines() or [type(e).__name__])[0]
+        ap.error(f"--lqr-spec {a.lqr_spec}: not a quadrotor LQR reference spec ({why})")
     path = a.init
     if path is not None:
         try:
@@ -550,10 +599,12 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
             ap.error(f"--init {path}: {e}")
         if p.system.name != "quadrotor2d" or not isinstance(p.lyapunov, nets.QuadraticLyapunov):
             ap.error(f"--init {path}: expected a quadrotor2d pair with a quadratic V")
-        default = system_class("quadrotor2d")({}).params
-        changed = sorted(k for k, v in p.system.params.items() if default.get(k) != v)
-        if changed:  # the trainer's plant is the default one
-            ap.error(f"--init {path}: system.params.{changed[0]} differs from the trained plant's")
+        plant = system_class("quadrotor2d")(plant).params
+        changed = sorted(k for k, v in p.system.params.items() if plant.get(k) != v)
+        if changed:  # the trainer's plant is the LQR reference spec's
+            ap.error(
+                f"--init {path}: system.params.{changed[0]} differs from the plant of --lqr-spec"
+            )
         first = p.controller.net.layers[0].weight.shape[0]
         if len(p.controller.net.layers) != 3 or first != a.hidden:
             ap.error(f"--init {path}: controller.hidden must be [{a.hidden}] (--hidden)")
@@ -599,7 +650,8 @@ def main(argv: list[str] | None = None) -> int:
     (out / "train.json").write_text(json.dumps(meta, indent=1))
     spec = a.spec or REPO / "specs" / f"quadrotor2d_M{a.M}.yaml"
     note = f"seed {a.seed}, {a.steps} steps, {best['train_seconds']:.0f} s"
-    text = spec_text(a.M, a.rho, a.hidden, note, command_line(a), a.guard_margin)
+    params = plant_params(yaml.safe_load(a.lqr_spec.read_text()))
+    text = spec_text(a.M, a.rho, a.hidden, note, command_line(a), a.guard_margin, params)
     if a.models is not None:  # the spec points at the models written here
         text = text.replace(f"../models/quadrotor2d_M{a.M}", str(out.resolve()))
     spec.write_text(text)

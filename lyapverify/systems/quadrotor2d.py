@@ -1,4 +1,4 @@
-"""Planar (2D) quadrotor (Appendix F), explicit Euler dt = 0.05.
+"""Planar (2D) quadrotor (Appendix F).
 
 State ``x = [x, z, theta, x_dot, z_dot, theta_dot]``, controls the two rotor thrusts
 ``u = [u1, u2]``:
@@ -7,9 +7,17 @@ State ``x = [x, z, theta, x_dot, z_dot, theta_dot]``, controls the two rotor thr
     z_ddot     =  (1/m) cos(theta) (u1 + u2) - g
     theta_ddot =  (l / I) (u1 - u2)
 
-``x_next = x + dt * [x_dot, z_dot, theta_dot, x_ddot, z_ddot, theta_ddot]`` (positions use
-the OLD velocities). The hover equilibrium is explicit: ``x_eq = 0``, ``u_eq = (mg/2, mg/2)``,
-and ``u`` is limited to ``[0, thrust_ratio * u_eq]`` per rotor (2.5 in the paper).
+Velocities always take an explicit Euler step, ``v+ = v + dt a``. The positions q take one of
+two (``position_integration``):
+
+- ``explicit_euler`` (default, with ``dt = 0.05``): ``q+ = q + dt v`` (the OLD velocities);
+- ``midpoint``: ``q+ = q + dt (v + v+) / 2``. With ``dt = 0.01`` this is the benchmark plant of
+  Yang et al. (2024), whose systems the paper evaluates (§6; their ``create_quadrotor2d_model``
+  is ``SecondOrderDiscreteTimeSystem`` with ``dt = 0.01`` and a midpoint position step).
+  Appendix F gives no time step. The paper's Table 3 quadrotor rows are for this plant.
+
+The hover equilibrium is explicit: ``x_eq = 0``, ``u_eq = (mg/2, mg/2)``, and ``u`` is limited
+to ``[0, thrust_ratio * u_eq]`` per rotor (2.5 in the paper).
 """
 
 from __future__ import annotations
@@ -22,6 +30,8 @@ import torch
 
 from lyapverify.errors import SpecError
 from lyapverify.systems.base import RateChannel, System
+
+POSITION_INTEGRATIONS = ("explicit_euler", "midpoint")
 
 
 class Quadrotor2D(System):
@@ -39,6 +49,7 @@ class Quadrotor2D(System):
         "theta_max": math.pi / 2,  # |theta| <= theta_max
         "vel_max": 4.0,  # |x_dot|, |z_dot| <= vel_max
         "omega_max": 3.0,  # |theta_dot| <= omega_max
+        "position_integration": "explicit_euler",  # explicit_euler | midpoint
     }
 
     def __init__(self, params: Mapping[str, Any] | None = None, *, where: str = "system.params"):
@@ -46,6 +57,13 @@ class Quadrotor2D(System):
         p = self.params
         self._m, self._l, self._I = float(p["m"]), float(p["l"]), float(p["I"])
         self._g, self._dt = float(p["g"]), float(p["dt"])
+        if p["position_integration"] not in POSITION_INTEGRATIONS:
+            raise SpecError(
+                "position_integration must be one of "
+                f"{', '.join(POSITION_INTEGRATIONS)}, got {p['position_integration']!r}",
+                where=where,
+            )
+        self._midpoint = p["position_integration"] == "midpoint"
         u_eq = self._m * self._g / 2.0  # hover: (u1 + u2) / m = g at theta = 0
         u_hi = float(p["thrust_ratio"]) * u_eq
         pm, tm, vm, om = (float(p[k]) for k in ("pos_max", "theta_max", "vel_max", "omega_max"))
@@ -77,4 +95,7 @@ class Quadrotor2D(System):
         z_ddot = torch.cos(theta) * thrust - self._g
         theta_ddot = (self._l / self._I) * (u1 - u2)
         acc = torch.cat([x_ddot, z_ddot, theta_ddot], dim=1)
-        return torch.cat([x[:, 0:3] + self._dt * vel, vel + self._dt * acc], dim=1)
+        vel_next = vel + self._dt * acc
+        if self._midpoint:  # q+ = q + dt (v + v+) / 2
+            return torch.cat([x[:, 0:3] + (0.5 * self._dt) * (vel + vel_next), vel_next], dim=1)
+        return torch.cat([x[:, 0:3] + self._dt * vel, vel_next], dim=1)
