@@ -42,10 +42,17 @@ PLANTS = {
 
 
 def system_line(params: dict) -> str:
+    """A quadrotor spec's ``system:`` line for the plant with these (non-default) params."""
     if not params:
         return "system: {name: quadrotor2d}\n"
     inner = ", ".join(f"{k}: {v}" for k, v in params.items())
     return f"system: {{name: quadrotor2d, params: {{{inner}}}}}\n"
+
+
+def plant_flag(params: dict | None) -> str:
+    """`` --plant NAME`` for a plant of :data:`PLANTS` other than the default ("" for it)."""
+    name = next((k for k, (pp, _) in PLANTS.items() if pp == (params or {})), None)
+    return "" if name in (None, "default") else f" --plant {name}"
 
 
 def _matrix(a) -> str:
@@ -56,7 +63,7 @@ def spec_text(K, P, M: int, rho: str, timeout: float, params: dict | None = None
     return (
         f"# 2D quadrotor, LQR reference pair (M = {M}): saturated linear feedback and V = x^T P x\n"
         "# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).\n"
-        f"# Written by `python tools/make_quadrotor2d_lqr.py{' --plant yang' if params else ''}`; "
+        f"# Written by `python tools/make_quadrotor2d_lqr.py{plant_flag(params)}`; "
         "proven with the exact-V bounds\n"
         "# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).\n"
         "task: verify\n"

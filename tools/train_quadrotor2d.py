@@ -81,6 +81,9 @@ from lyapverify.synthesis.runner import export_models  # noqa: E402
 from lyapverify.systems import system_class  # noqa: E402
 from lyapverify.unroll import UnrolledCondition  # noqa: E402
 
+sys.path.insert(0, str(REPO / "tools"))
+from make_quadrotor2d_lqr import system_line  # noqa: E402  (the spec's system: line)
+
 SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Remark 6.3)
 # Where every trained pair since stop 12 failed first (docs/synthesis.md): theta ~ 0.8,
 # z_dot ~ -1.2, theta_dot ~ -2.9, and its mirror (theta, theta_dot negated); state index ->
@@ -186,14 +189,22 @@ def face_level(Q: torch.Tensor, j: int, v: int, k: float, h: torch.Tensor) -> to
 class Trainer:
     """Controller, V, the PGD buffer and the training terms (shapes: ``x: [B, 6]``)."""
 
-    def __init__(self, args: argparse.Namespace, init=None, lyapunov: dict | None = None):
+    def __init__(
+        self,
+        args: argparse.Namespace,
+        init=None,
+        lyapunov: dict | None = None,
+        ref: dict | None = None,
+    ):
         """``init``: a problem whose controller and V start the run; ``lyapunov``: a quadratic
-        V's state dict that replaces V (see :func:`load_starts`)."""
+        V's state dict that replaces V; ``ref``: the parsed ``--lqr-spec`` (read here when
+        None; see :func:`load_starts`)."""
         self.a = args
         self.M, self.sigma = args.M, SIGMA[args.M]
         self.g = torch.Generator().manual_seed(args.seed)
         torch.manual_seed(args.seed)
-        ref = yaml.safe_load(args.lqr_spec.read_text())
+        if ref is None:
+            ref = yaml.safe_load(args.lqr_spec.read_text())
         self.system = system_class("quadrotor2d")(plant_params(ref))
         self.lo = self.system.domain_lower.reshape(-1).float()
         self.up = self.system.domain_upper.reshape(-1).float()
@@ -431,14 +442,6 @@ def plant_params(ref: dict) -> dict:
     return dict((ref.get("system") or {}).get("params") or {})
 
 
-def system_line(params: dict) -> str:
-    """The spec's ``system:`` line for the plant with these (non-default) params."""
-    if not params:
-        return "system: {name: quadrotor2d}\n"
-    inner = ", ".join(f"{k}: {v}" for k, v in params.items())
-    return f"system: {{name: quadrotor2d, params: {{{inner}}}}}\n"
-
-
 def spec_text(
     M: int,
     rho: float,
@@ -576,8 +579,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
-    """``(problem of --init or None, state dict of --lyapunov or None)``, checked against the
-    trainer's shapes; a bad file is one ``ap.error`` line (exit 2) before any work."""
+    """``(problem of --init or None, state dict of --lyapunov or None, parsed --lqr-spec)``,
+    checked against the trainer's shapes and plant; a bad file is one ``ap.error`` line (exit
+    2) before any work."""
     if not a.lyapunov_scale > 0:
         ap.error(f"--lyapunov-scale: expected a positive factor, got {a.lyapunov_scale}")
     if a.freeze_lyapunov and a.init is None and a.lyapunov is None:
@@ -585,8 +589,7 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
     init = sd = None
     try:
         ref = yaml.safe_load(a.lqr_spec.read_text())
-        plant = plant_params(ref)
-        system_class("quadrotor2d")(plant)
+        plant = system_class("quadrotor2d")(plant_params(ref)).params
         float(ref["rho"]), ref["controller"]["K"], ref["lyapunov"]["P"]
     except (UserError, OSError, ValueError, TypeError, KeyError, yaml.YAMLError) as e:
         why = (str(e).splitlines() or [type(e).__name__])[0]
@@ -599,7 +602,6 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
             ap.error(f"--init {path}: {e}")
         if p.system.name != "quadrotor2d" or not isinstance(p.lyapunov, nets.QuadraticLyapunov):
             ap.error(f"--init {path}: expected a quadrotor2d pair with a quadratic V")
-        plant = system_class("quadrotor2d")(plant).params
         changed = sorted(k for k, v in p.system.params.items() if plant.get(k) != v)
         if changed:  # the trainer's plant is the LQR reference spec's
             ap.error(
@@ -619,7 +621,7 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
         if not ok or "eps" not in sd:
             ap.error(f"--lyapunov {path}: expected a state dict with R: [r, 6] and eps")
         sd = {k: v.float() for k, v in sd.items()}
-    return init, sd
+    return init, sd, ref
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -638,9 +640,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(
             f"--guard-margin: expected a margin in [0, 3) (theta_dot's half range), got {a.guard_margin}"
         )
-    init, lyapunov = load_starts(ap, a)
+    init, lyapunov, ref = load_starts(ap, a)
     torch.set_num_threads(a.threads)
-    trainer = Trainer(a, init, lyapunov)
+    trainer = Trainer(a, init, lyapunov, ref)
     best = trainer.train()
     out = a.models or REPO / "models" / f"quadrotor2d_M{a.M}"
     trainer.controller.load_state_dict(best.pop("controller"))
@@ -650,7 +652,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "train.json").write_text(json.dumps(meta, indent=1))
     spec = a.spec or REPO / "specs" / f"quadrotor2d_M{a.M}.yaml"
     note = f"seed {a.seed}, {a.steps} steps, {best['train_seconds']:.0f} s"
-    params = plant_params(yaml.safe_load(a.lqr_spec.read_text()))
+    params = plant_params(ref)
     text = spec_text(a.M, a.rho, a.hidden, note, command_line(a), a.guard_margin, params)
     if a.models is not None:  # the spec points at the models written here
         text = text.replace(f"../models/quadrotor2d_M{a.M}", str(out.resolve()))
