@@ -23,6 +23,8 @@ TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_dt005_M{M}.yaml" for M
 TRAINED += [REPO / "specs" / "candidates" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]
 # the stop-15 M = 1 pair, the start of the shipped ones (verified, docs/reports/candidates/)
 TRAINED += [REPO / "specs" / "candidates" / "quadrotor2d_M1_base.yaml"]
+# the stop-24 M = 1 row (Yang et al.'s plant, guard margin 0.03), the start of the stop-25 row
+TRAINED += [REPO / "specs" / "candidates" / "quadrotor2d_M1_yang_stop24.yaml"]
 
 
 # a trained pair on the trainer's default plant (the default --lqr-spec's)
@@ -180,6 +182,9 @@ def test_face_level_is_the_exit_qp_minimum(seed):
             "--attack-face-starts: expected a share in [0, 1], got 1.5",
         ),
         ("--attack-starts", "0", "--attack-starts: expected a positive count, got 0"),
+        ("--witness", "README.md", "--witness README.md: not a falsified verify report"),
+        ("--witness-width", "0", "--witness-width: expected a share in (0, 1], got 0.0"),
+        ("--witness-starts", "1.5", "--witness-starts: expected a share in [0, 1], got 1.5"),
     ],
 )
 def test_bad_flag_is_one_line_exit_2_before_any_work(tmp_path, capsys, flag, value, message):
@@ -390,3 +395,91 @@ def test_lqr_tool_writes_the_plant_into_its_specs(tmp_path):
         p = problem_from_spec(load_spec(tmp_path / "s.yaml").model)
         assert p.system.params["dt"] == dt and p.system.params["position_integration"] == mode
         assert prefix.startswith("quadrotor2d_")
+
+
+def test_rate_guard_at_margin_0_leaves_X_by_rounding_on_the_shipped_M1_pair(tmp_path):
+    """The M = 1 row proves its guard at margin 0.01 (stop 25). At margin 0 the guard puts
+    theta_dot+ on X's face exactly, and rounding takes it out: the float64 recheck must call
+    that an exit (no tolerance on X), not a pass. The same search at the shipped margin finds
+    no counterexample below the shipped rho."""
+    import yaml
+
+    from lyapverify.spec import validate_spec
+
+    f = REPO / "specs" / "quadrotor2d_M1.yaml"
+    if not f.is_file():
+        pytest.skip("spec not shipped")
+    raw = yaml.safe_load(f.read_text())
+    shipped = problem_from_spec(load_spec(f).model)
+    raw["controller"]["guard"]["margin"] = 0.0
+    p = problem_from_spec(validate_spec(raw, where=str(f), base_dir=f.parent).model)
+    rho = shipped.rho
+    ce = find_counterexamples(p.with_rho(rho), seed=0, n_starts=8192, steps=100)
+    rc = recheck_by_simulation(p, ce.x, rho=rho)
+    reasons = [r for r, ok in zip(rc.reasons, rc.confirmed.tolist(), strict=True) if ok]
+    assert any("theta_dot" in r and "leaves the domain" in r for r in reasons)
+    ce = find_counterexamples(shipped, seed=0, n_starts=8192, steps=100)
+    assert not bool(recheck_by_simulation(shipped, ce.x).confirmed.any())
+
+
+def _witness_report(path, x):
+    path.write_text(json.dumps({"status": "falsified", "counterexample": {"x": x}}))
+    return path
+
+
+@pytest.mark.parametrize("plant", [{}, {"dt": 0.01, "position_integration": "midpoint"}])
+def test_mirror_is_a_symmetry_of_the_plant(plant):
+    """MIRROR (the witness boxes' mirror image) maps the step onto itself with u1 <-> u2."""
+    tool = _tool()
+    system = system_class("quadrotor2d")(plant)
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(64, 6, generator=g, dtype=torch.float64)
+    u = 3.0 * torch.rand(64, 2, generator=g, dtype=torch.float64)
+    m = tool.MIRROR.double()
+    assert torch.allclose(system(x * m, u.flip(1)), system(x, u) * m, atol=1e-12)
+    assert not torch.allclose(system(x * m, u), system(x, u) * m, atol=1e-6)  # u must swap
+
+
+def test_witness_boxes_hold_the_witness_and_its_mirror_inside_X(tmp_path):
+    tool = _tool()
+    a = tool.parser().parse_args(
+        ["--witness", str(_witness_report(tmp_path / "r.json", [0.74, 0.1, 0.2, 1.0, 2.0, -2.99]))]
+    )
+    points = tool.load_witnesses(tool.parser(), a)
+    trainer = tool.Trainer(a, witnesses=points)
+    boxes = trainer.witness_boxes
+    assert len(boxes) == 2
+    for (lo, up), c in zip(boxes, (points[0], points[0] * tool.MIRROR.double()), strict=True):
+        assert bool((lo <= c.float()).all() and (c.float() <= up).all())
+        assert bool((lo >= trainer.lo).all() and (up <= trainer.up).all())  # clipped to X
+    assert float(boxes[0][1][0]) == pytest.approx(0.75)  # x's face
+    assert float(boxes[0][0][0]) == pytest.approx(0.74 - 0.05 * 0.75)
+    # a share --witness-starts of the PGD's starts lies in the boxes (0 steps: the starts)
+    x = trainer.pgd(4000, 0)
+    inside = torch.zeros(len(x), dtype=torch.bool)
+    for lo, up in boxes:
+        inside |= ((x >= lo) & (x <= up)).all(1)
+    assert int(inside[:1000].sum()) == 1000 and int(inside[1000:].sum()) < 30
+    assert len(trainer.selection_boxes()) == 3  # X and the two witness boxes
+
+
+def test_witness_outside_X_is_one_line_exit_2(tmp_path, capsys):
+    tool = _tool()
+    bad = _witness_report(tmp_path / "r.json", [0.9, 0, 0, 0, 0, 0])
+    with pytest.raises(SystemExit) as e:
+        tool.main(["--witness", str(bad), "--models", str(tmp_path / "m")])
+    assert e.value.code == 2
+    assert (
+        "counterexample.x is not a state in X" in capsys.readouterr().err.strip().splitlines()[-1]
+    )
+    assert not (tmp_path / "m").exists()
+
+
+def test_witness_run_writes_its_paths_into_train_json_and_the_command(tmp_path):
+    tool = _tool()
+    r = _witness_report(tmp_path / "r.json", [0.1, 0.1, 0.2, 1.0, 2.0, -2.99])
+    out = ["--models", str(tmp_path / "m"), "--spec", str(tmp_path / "q.yaml")]
+    assert tool.main(["--steps", "1", "--quiet", "--witness", str(r), *out]) == 0
+    meta = json.loads((tmp_path / "m" / "train.json").read_text())
+    assert meta["args"]["witness"] == [str(r)]
+    assert f"--witness {r}" in (tmp_path / "q.yaml").read_text()

@@ -40,16 +40,22 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   clean level, capped by the face levels and lowered by the verifier's own attack
   (:meth:`Trainer.attacked_level`: ``--attack-starts`` x ``--attack-steps``, and with
   ``--pocket-boxes`` also inside the boxes of ``POCKETS``, where the trained pairs fail
-  first; its counterexamples join the buffer); the pair with the largest volume below
+  first, and inside the witness boxes below; its counterexamples join the buffer); the pair with the largest volume below
   min(clean level, 1) is kept, and ``lambda`` follows that level.
   ``--select-from N`` keeps no pair before step N (a warm start's own pair can pass the sampled
   check for another M and would be kept).
+- **the verifier's witnesses** (the loop's "add its counterexamples to D"): ``--witness
+  REPORT`` (repeatable) reads the counterexample of a ``falsified`` verify report; a box of
+  ``--witness-width`` x X's half widths around it and around its mirror image
+  (:data:`MIRROR`) gets a share ``--witness-starts`` of every training PGD's starts and is
+  searched by the selection attack. The verifier's failures sit in pockets (F ~ 1e-6 there)
+  that a search over all of X rarely enters.
 
 Seeded and single-threaded by default, so a run repeats exactly on the same machine.
 
 usage: python tools/train_quadrotor2d.py [--M 1] [--steps 8000] [--rho 0.8] [--seed 0]
        [--lqr-spec SPEC] [--init SPEC [--lyapunov-scale C] [--freeze-lyapunov]]
-       [--select-from N] [--lambda-growth G]
+       [--select-from N] [--lambda-growth G] [--witness REPORT ...]
        then: lyapverify run specs/quadrotor2d_M1.yaml
 """
 
@@ -90,6 +96,8 @@ SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Rema
 # range, the other coordinates over all of X. A search over X misses these pockets.
 POCKETS = {2: (0.5, 1.1), 4: (-2.0, -0.5), 5: (-3.0, -2.5)}
 MIRRORED = (2, 5)
+# the plant's mirror x -> -x (u1 <-> u2): x, theta, x_dot and theta_dot change sign
+MIRROR = torch.tensor([-1.0, 1.0, -1.0, -1.0, 1.0, -1.0])
 VOLUME_X = 1.5 * 1.5 * math.pi * 8 * 8 * 6  # |X| of the quadrotor, ~2714.3
 
 
@@ -186,6 +194,19 @@ def face_level(Q: torch.Tensor, j: int, v: int, k: float, h: torch.Tensor) -> to
     return torch.where(inside, h * h / s, on_face)
 
 
+def witness_boxes(
+    points: torch.Tensor, lo: torch.Tensor, up: torch.Tensor, width: float
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Boxes ``(lo, up)``, each ``[6]``, of ``width`` x X's half widths around each of
+    ``points: [W, 6]`` and its mirror image, clipped to X: ``2 W`` boxes."""
+    half = (up - lo) / 2 * width
+    boxes = []
+    for x in points:
+        for c in (x, x * MIRROR):
+            boxes.append((torch.maximum(c - half, lo), torch.minimum(c + half, up)))
+    return boxes
+
+
 class Trainer:
     """Controller, V, the PGD buffer and the training terms (shapes: ``x: [B, 6]``)."""
 
@@ -195,10 +216,12 @@ class Trainer:
         init=None,
         lyapunov: dict | None = None,
         ref: dict | None = None,
+        witnesses: torch.Tensor | None = None,
     ):
         """``init``: a problem whose controller and V start the run; ``lyapunov``: a quadratic
         V's state dict that replaces V; ``ref``: the parsed ``--lqr-spec`` (read here when
-        None; see :func:`load_starts`)."""
+        None; see :func:`load_starts`); ``witnesses: [W, 6]``: the verifier's counterexamples
+        (:func:`load_witnesses`), whose boxes the PGD and the selection attack search."""
         self.a = args
         self.M, self.sigma = args.M, SIGMA[args.M]
         self.g = torch.Generator().manual_seed(args.seed)
@@ -239,6 +262,8 @@ class Trainer:
         self.sched = torch.optim.lr_scheduler.StepLR(self.opt, args.lr_decay_every, args.lr_decay)
         self.buffer = torch.zeros(0, 6)
         self.faces = uncontrolled_rows(self.system)  # [(j, v, k)]: x+_j = x_j + k x_v
+        points = torch.zeros(0, 6) if witnesses is None else witnesses.float()
+        self.witness_boxes = witness_boxes(points, self.lo, self.up, args.witness_width)
 
     def uniform(self, k: int) -> torch.Tensor:
         return self.lo + (self.up - self.lo) * torch.rand(k, 6, generator=self.g)
@@ -267,6 +292,12 @@ class Trainer:
         delta]`` (``spread``), so that violations well below the top level are sought too
         (a search at the top level alone settles on violators with V near it)."""
         x = self.uniform(k)
+        n = int(k * self.a.witness_starts) if self.witness_boxes else 0
+        if n:  # a share of the starts inside the witness boxes
+            lo = torch.stack([b[0] for b in self.witness_boxes])  # [2W, 6]
+            up = torch.stack([b[1] for b in self.witness_boxes])
+            i = torch.randint(0, len(lo), (n,), generator=self.g)
+            x[:n] = lo[i] + (up[i] - lo[i]) * torch.rand(n, 6, generator=self.g)
         top = 1.0 + self.a.delta
         if self.a.pgd_levels == "spread":
             level = 0.3 + (top - 0.3) * torch.rand(k, generator=self.g)
@@ -322,7 +353,7 @@ class Trainer:
 
     def selection_boxes(self) -> list[tuple[torch.Tensor, torch.Tensor] | None]:
         """The boxes the selection attack searches: X itself (``None``), and with
-        ``--pocket-boxes`` the two mirror boxes of :data:`POCKETS`."""
+        ``--pocket-boxes`` the two mirror boxes of :data:`POCKETS`, and the witness boxes."""
         boxes: list = [None]
         if self.a.pocket_boxes:
             for sign in (1.0, -1.0):
@@ -332,7 +363,7 @@ class Trainer:
                         a, b = -b, -a
                     lo[j], up[j] = a, b
                 boxes.append((lo, up))
-        return boxes
+        return boxes + self.witness_boxes
 
     def attacked_level(self, level: float, rounds: int = 2) -> float:
         """``level`` lowered to the smallest V of the verifier's own attack
@@ -435,6 +466,17 @@ def command_line(a: argparse.Namespace) -> str:
                 f"{flag} {' '.join(map(str, v))}" if isinstance(v, list) else f"{flag} {v}"
             )
     return " ".join(["python tools/train_quadrotor2d.py", *parts])
+
+
+def json_args(a: argparse.Namespace) -> dict:
+    """The arguments as JSON data: paths (alone or in lists, e.g. ``--witness``) as strings."""
+
+    def plain(v):
+        if isinstance(v, list):
+            return [plain(x) for x in v]
+        return str(v) if isinstance(v, Path) else v
+
+    return {k: plain(v) for k, v in vars(a).items()}
 
 
 def plant_params(ref: dict) -> dict:
@@ -571,6 +613,24 @@ def parser() -> argparse.ArgumentParser:
         default=0,
         help="keep no pair before this step (a warm start's own pair may pass the sampled check)",
     )
+    ap.add_argument(
+        "--witness",
+        type=Path,
+        action="extend",
+        nargs="+",
+        default=[],
+        help="a falsified verify report (lyapverify run --json) whose counterexample's box "
+        "the PGD and the selection attack search (repeatable)",
+    )
+    ap.add_argument(
+        "--witness-width", type=float, default=0.05, help="witness box, x X's half widths"
+    )
+    ap.add_argument(
+        "--witness-starts",
+        type=float,
+        default=0.25,
+        help="share of the training PGD's starts inside the witness boxes",
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--models", type=Path, default=None, help="default models/quadrotor2d_M<M>")
     ap.add_argument("--spec", type=Path, default=None, help="default specs/quadrotor2d_M<M>.yaml")
@@ -624,6 +684,31 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
     return init, sd, ref
 
 
+def load_witnesses(ap: argparse.ArgumentParser, a: argparse.Namespace) -> torch.Tensor:
+    """``[W, 6]``: the counterexamples of the ``--witness`` reports; a file that is not a
+    falsified verify report with a state in X is one ``ap.error`` line (exit 2)."""
+    if not 0.0 < a.witness_width <= 1.0:
+        ap.error(f"--witness-width: expected a share in (0, 1], got {a.witness_width}")
+    if not 0.0 <= a.witness_starts <= 1.0:
+        ap.error(f"--witness-starts: expected a share in [0, 1], got {a.witness_starts}")
+    system = system_class("quadrotor2d")({})
+    hi = torch.minimum(system.domain_upper.reshape(-1), -system.domain_lower.reshape(-1))
+    points = []
+    for path in a.witness:
+        try:
+            x = torch.tensor(
+                json.loads(path.read_text())["counterexample"]["x"], dtype=torch.float64
+            )
+            ok = x.shape == (6,) and bool((x.abs() <= hi).all())
+        except (OSError, ValueError, TypeError, KeyError, RuntimeError) as e:
+            why = (str(e).splitlines() or [type(e).__name__])[0]
+            ap.error(f"--witness {path}: not a falsified verify report ({why})")
+        if not ok:
+            ap.error(f"--witness {path}: counterexample.x is not a state in X (6 values)")
+        points.append(x)
+    return torch.stack(points) if points else torch.zeros(0, 6, dtype=torch.float64)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = parser()
     a = ap.parse_args(argv)
@@ -641,14 +726,15 @@ def main(argv: list[str] | None = None) -> int:
             f"--guard-margin: expected a margin in [0, 3) (theta_dot's half range), got {a.guard_margin}"
         )
     init, lyapunov, ref = load_starts(ap, a)
+    witnesses = load_witnesses(ap, a)
     torch.set_num_threads(a.threads)
-    trainer = Trainer(a, init, lyapunov, ref)
+    trainer = Trainer(a, init, lyapunov, ref, witnesses)
     best = trainer.train()
     out = a.models or REPO / "models" / f"quadrotor2d_M{a.M}"
     trainer.controller.load_state_dict(best.pop("controller"))
     trainer.V.load_state_dict(best.pop("lyapunov"))
     best["onnx_check"] = export_models(trainer, out)  # controller/lyapunov .pt and .onnx
-    meta = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(a).items()}, **best}
+    meta = {"args": json_args(a), **best}
     (out / "train.json").write_text(json.dumps(meta, indent=1))
     spec = a.spec or REPO / "specs" / f"quadrotor2d_M{a.M}.yaml"
     note = f"seed {a.seed}, {a.steps} steps, {best['train_seconds']:.0f} s"
