@@ -8,12 +8,13 @@ import json
 
 import pytest
 import torch
+import yaml
 from conftest import REPO
 from test_verify_spec import _sublevel_points
 
 from lyapverify.attack import find_counterexamples, recheck_by_simulation
 from lyapverify.problem import problem_from_spec
-from lyapverify.spec import load_spec
+from lyapverify.spec import load_spec, validate_spec
 from lyapverify.systems import system_class
 
 TRAINED = [REPO / "specs" / f"quadrotor2d_M{M}.yaml" for M in (1, 2, 3)]  # Yang et al.'s plant
@@ -402,10 +403,6 @@ def test_rate_guard_at_margin_0_leaves_X_by_rounding_on_the_shipped_M1_pair(tmp_
     theta_dot+ on X's face exactly, and rounding takes it out: the float64 recheck must call
     that an exit (no tolerance on X), not a pass. The same search at the shipped margin finds
     no counterexample below the shipped rho."""
-    import yaml
-
-    from lyapverify.spec import validate_spec
-
     f = REPO / "specs" / "quadrotor2d_M1.yaml"
     if not f.is_file():
         pytest.skip("spec not shipped")
@@ -445,7 +442,7 @@ def test_witness_boxes_hold_the_witness_and_its_mirror_inside_X(tmp_path):
     a = tool.parser().parse_args(
         ["--witness", str(_witness_report(tmp_path / "r.json", [0.74, 0.1, 0.2, 1.0, 2.0, -2.99]))]
     )
-    points = tool.load_witnesses(tool.parser(), a)
+    points = tool.load_witnesses(tool.parser(), a, {})
     trainer = tool.Trainer(a, witnesses=points)
     boxes = trainer.witness_boxes
     assert len(boxes) == 2

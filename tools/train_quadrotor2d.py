@@ -40,8 +40,8 @@ The recipe (docs/synthesis.md, "2D quadrotor"), every step of ``--steps``:
   clean level, capped by the face levels and lowered by the verifier's own attack
   (:meth:`Trainer.attacked_level`: ``--attack-starts`` x ``--attack-steps``, and with
   ``--pocket-boxes`` also inside the boxes of ``POCKETS``, where the trained pairs fail
-  first, and inside the witness boxes below; its counterexamples join the buffer); the pair with the largest volume below
-  min(clean level, 1) is kept, and ``lambda`` follows that level.
+  first, and inside the witness boxes below; its counterexamples join the buffer); the pair
+  with the largest volume below min(clean level, 1) is kept, and ``lambda`` follows that level.
   ``--select-from N`` keeps no pair before step N (a warm start's own pair can pass the sampled
   check for another M and would be kept).
 - **the verifier's witnesses** (the loop's "add its counterexamples to D"): ``--witness
@@ -684,22 +684,23 @@ def load_starts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
     return init, sd, ref
 
 
-def load_witnesses(ap: argparse.ArgumentParser, a: argparse.Namespace) -> torch.Tensor:
-    """``[W, 6]``: the counterexamples of the ``--witness`` reports; a file that is not a
-    falsified verify report with a state in X is one ``ap.error`` line (exit 2)."""
+def load_witnesses(ap: argparse.ArgumentParser, a: argparse.Namespace, ref: dict) -> torch.Tensor:
+    """``[W, 6]``: the counterexamples of the ``--witness`` reports, checked against X of the
+    plant of ``ref`` (the parsed ``--lqr-spec``); a file that is not a falsified verify report
+    with a state in X is one ``ap.error`` line (exit 2)."""
     if not 0.0 < a.witness_width <= 1.0:
         ap.error(f"--witness-width: expected a share in (0, 1], got {a.witness_width}")
     if not 0.0 <= a.witness_starts <= 1.0:
         ap.error(f"--witness-starts: expected a share in [0, 1], got {a.witness_starts}")
-    system = system_class("quadrotor2d")({})
-    hi = torch.minimum(system.domain_upper.reshape(-1), -system.domain_lower.reshape(-1))
+    system = system_class("quadrotor2d")(plant_params(ref))
+    lo, up = system.domain_lower.reshape(-1), system.domain_upper.reshape(-1)
     points = []
     for path in a.witness:
         try:
             x = torch.tensor(
                 json.loads(path.read_text())["counterexample"]["x"], dtype=torch.float64
             )
-            ok = x.shape == (6,) and bool((x.abs() <= hi).all())
+            ok = x.shape == (6,) and bool(((lo <= x) & (x <= up)).all())
         except (OSError, ValueError, TypeError, KeyError, RuntimeError) as e:
             why = (str(e).splitlines() or [type(e).__name__])[0]
             ap.error(f"--witness {path}: not a falsified verify report ({why})")
@@ -726,7 +727,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--guard-margin: expected a margin in [0, 3) (theta_dot's half range), got {a.guard_margin}"
         )
     init, lyapunov, ref = load_starts(ap, a)
-    witnesses = load_witnesses(ap, a)
+    witnesses = load_witnesses(ap, a, ref)
     torch.set_num_threads(a.threads)
     trainer = Trainer(a, init, lyapunov, ref, witnesses)
     best = trainer.train()
