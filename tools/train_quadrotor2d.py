@@ -92,10 +92,9 @@ from make_quadrotor2d_lqr import system_line  # noqa: E402  (the spec's system: 
 
 SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}  # the paper's sigma (Remark 6.3)
 # Where every trained pair since stop 12 failed first (docs/synthesis.md): theta ~ 0.8,
-# z_dot ~ -1.2, theta_dot ~ -2.9, and its mirror (theta, theta_dot negated); state index ->
+# z_dot ~ -1.2, theta_dot ~ -2.9, and its mirror image (:func:`mirror_box`); state index ->
 # range, the other coordinates over all of X. A search over X misses these pockets.
 POCKETS = {2: (0.5, 1.1), 4: (-2.0, -0.5), 5: (-3.0, -2.5)}
-MIRRORED = (2, 5)
 # the plant's mirror x -> -x (u1 <-> u2): x, theta, x_dot and theta_dot change sign
 MIRROR = torch.tensor([-1.0, 1.0, -1.0, -1.0, 1.0, -1.0])
 VOLUME_X = 1.5 * 1.5 * math.pi * 8 * 8 * 6  # |X| of the quadrotor, ~2714.3
@@ -194,16 +193,23 @@ def face_level(Q: torch.Tensor, j: int, v: int, k: float, h: torch.Tensor) -> to
     return torch.where(inside, h * h / s, on_face)
 
 
+def mirror_box(lo: torch.Tensor, up: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The image ``(lo, up)`` (each ``[6]``) of a box under :data:`MIRROR`."""
+    a, b = lo * MIRROR, up * MIRROR
+    return torch.minimum(a, b), torch.maximum(a, b)
+
+
 def witness_boxes(
     points: torch.Tensor, lo: torch.Tensor, up: torch.Tensor, width: float
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Boxes ``(lo, up)``, each ``[6]``, of ``width`` x X's half widths around each of
-    ``points: [W, 6]`` and its mirror image, clipped to X: ``2 W`` boxes."""
+    ``points: [W, 6]``, clipped to X, and their mirror images (X is symmetric): ``2 W``
+    boxes."""
     half = (up - lo) / 2 * width
     boxes = []
     for x in points:
-        for c in (x, x * MIRROR):
-            boxes.append((torch.maximum(c - half, lo), torch.minimum(c + half, up)))
+        box = (torch.maximum(x - half, lo), torch.minimum(x + half, up))
+        boxes += [box, mirror_box(*box)]
     return boxes
 
 
@@ -356,13 +362,10 @@ class Trainer:
         ``--pocket-boxes`` the two mirror boxes of :data:`POCKETS`, and the witness boxes."""
         boxes: list = [None]
         if self.a.pocket_boxes:
-            for sign in (1.0, -1.0):
-                lo, up = self.lo.clone(), self.up.clone()
-                for j, (a, b) in POCKETS.items():
-                    if j in MIRRORED and sign < 0:
-                        a, b = -b, -a
-                    lo[j], up[j] = a, b
-                boxes.append((lo, up))
+            lo, up = self.lo.clone(), self.up.clone()
+            for j, (a, b) in POCKETS.items():
+                lo[j], up[j] = a, b
+            boxes += [(lo, up), mirror_box(lo, up)]
         return boxes + self.witness_boxes
 
     def attacked_level(self, level: float, rounds: int = 2) -> float:
