@@ -17,7 +17,7 @@
 # Report: docs/reports/quadrotor2d_M1.json.
 task: verify
 system: {name: quadrotor2d, params: {dt: 0.01, position_integration: midpoint}}
-controller: {state_dict: ../models/quadrotor2d_M1/controller.pt, hidden: [8], activation: leaky_relu, guard: {state: theta_dot, margin: 0.01}}
+controller: {onnx: ../models/quadrotor2d_M1/controller.onnx}
 lyapunov: {type: quadratic, state_dict: ../models/quadrotor2d_M1/lyapunov.pt}
 condition: {M: 1, sigma: [1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
 rho: 1.0

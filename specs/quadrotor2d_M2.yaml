@@ -10,7 +10,7 @@
 # Report: docs/reports/quadrotor2d_M2.json.
 task: verify
 system: {name: quadrotor2d, params: {dt: 0.01, position_integration: midpoint}}
-controller: {state_dict: ../models/quadrotor2d_M2/controller.pt, hidden: [8], activation: leaky_relu, guard: {state: theta_dot, margin: 0.03}}
+controller: {onnx: ../models/quadrotor2d_M2/controller.onnx}
 lyapunov: {type: quadratic, state_dict: ../models/quadrotor2d_M2/lyapunov.pt}
 condition: {M: 2, sigma: [0.4, 1.6], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
 rho: 1.01
