@@ -1,38 +1,27 @@
 """Shared test fixtures.
 
-``shared_dir``: the project's ``../shared`` folder (paper, external cases); tests that
-need it skip when it is absent, as in CI on a clean clone. LYAPVERIFY_SHARED overrides.
+``external_dir``: ``tests/data/external``, the six external cases (controller/Lyapunov pairs
+trained by another group, MIT licence; provenance in its README.md), kept in the repository
+so that every clone runs the tests that use them. ``EXTERNAL_CASES``: their folder names.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _shared() -> Path | None:
-    env = os.environ.get("LYAPVERIFY_SHARED")
-    p = Path(env) if env else REPO.parent / "shared"
-    return p if (p / "external").is_dir() else None
-
-
-SHARED = _shared()
-EXTERNAL_CASES = (
-    sorted(d.name for d in (SHARED / "external").iterdir() if (d / "case.json").is_file())
-    if SHARED
-    else []
-)
+EXTERNAL = REPO / "tests" / "data" / "external"
+EXTERNAL_CASES = sorted(d.name for d in EXTERNAL.iterdir() if (d / "case.json").is_file())
+if len(EXTERNAL_CASES) != 6:  # a broken checkout must fail, not silently run fewer tests
+    raise RuntimeError(f"expected the six external cases in {EXTERNAL}, found {EXTERNAL_CASES}")
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    if SHARED is None:
-        pytest.skip("../shared is absent")
-    return SHARED
+def external_dir() -> Path:
+    """``tests/data/external``: one folder per case, ``reference.py`` beside them."""
+    return EXTERNAL
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -211,12 +211,12 @@ def test_library_entry_point_and_bare_condition(grid_rho):
     assert len(exported_find(cond, n_starts=2048, steps=50, seed=0, origin_box=0.012)) > 0
 
 
-def _external_pendulum_problem(shared_dir, M, sigma, rho):
+def _external_pendulum_problem(external_dir, M, sigma, rho):
     import json
 
     from lyapverify.systems.onnx_plant import OnnxPlant
 
-    d = shared_dir / "external" / "pendulum_state_feedback"
+    d = external_dir / "pendulum_state_feedback"
     case = json.loads((d / "case.json").read_text())
     plant = OnnxPlant(d / "dynamics.onnx", u_lower=case["u_lower"], u_upper=case["u_upper"])
     c = nets.OnnxController(d / "controller.onnx", 2, 1)
@@ -237,9 +237,9 @@ def _external_pendulum_problem(shared_dir, M, sigma, rho):
     )
 
 
-def test_external_pendulum_M3_clean_at_700_falsified_above_710(shared_dir):
+def test_external_pendulum_M3_clean_at_700_falsified_above_710(external_dir):
     """case.json: alpha-beta-CROWN proves M=3 at rho 700; sampled violations appear at V ~ 708-710."""
-    p = _external_pendulum_problem(shared_dir, 3, SIGMA3, 700.0)
+    p = _external_pendulum_problem(external_dir, 3, SIGMA3, 700.0)
     ce = find_counterexamples(p, n_starts=4096, steps=50, seed=0)
     assert len(ce) == 0 or not bool(recheck_by_simulation(p, ce.x).confirmed.any())
     p_hi = p.with_rho(720.0)

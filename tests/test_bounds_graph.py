@@ -43,8 +43,8 @@ def _ort(model_bytes_or_path, feeds):
 
 @pytest.mark.parametrize("case", EXTERNAL_CASES)
 @pytest.mark.parametrize("part", ["controller", "lyapunov", "dynamics"])
-def test_external_graphmodule_matches_onnxruntime(shared_dir, case, part):
-    path = shared_dir / "external" / case / f"{part}.onnx"
+def test_external_graphmodule_matches_onnxruntime(external_dir, case, part):
+    path = external_dir / case / f"{part}.onnx"
     g = load_graph(path)
     gm = g.as_module()
     gen = torch.Generator().manual_seed(0)
@@ -99,9 +99,9 @@ def test_examples_graphmodule_and_reexport(make):
     assert lb.shape == (4, mod(x).shape[1]) and bool((lb <= ub).all())
 
 
-def test_composed_closed_loop_reexport(shared_dir):
+def test_composed_closed_loop_reexport(external_dir):
     """controller + dynamics + lyapunov from ONNX, wrapped as GraphModules, re-exported."""
-    case = shared_dir / "external" / "pendulum_state_feedback"
+    case = external_dir / "pendulum_state_feedback"
     ctrl = load_graph(case / "controller.onnx").as_module()
     dyn = load_graph(case / "dynamics.onnx").as_module()
     lyap = load_graph(case / "lyapunov.onnx").as_module()

@@ -44,8 +44,8 @@ def _three(bg, xl, xu, tol=1e-4, alpha_iterations=5, **kw):
 
 
 @pytest.mark.parametrize("case", EXTERNAL_CASES)
-def test_external_graphs_sound(shared_dir, case):
-    d = shared_dir / "external" / case
+def test_external_graphs_sound(external_dir, case):
+    d = external_dir / case
     info = json.loads((d / "case.json").read_text())
     lo = torch.tensor(info["box_lower"], dtype=torch.float32)
     hi = torch.tensor(info["box_upper"], dtype=torch.float32)

@@ -188,11 +188,9 @@ def test_onnx_nan_weights_named(tmp_path):
         nets.OnnxLyapunov(tmp_path / "junk.onnx", 2)
 
 
-@pytest.mark.parametrize("case_name", EXTERNAL_CASES or ["none"])
-def test_external_models_load_and_agree_with_onnxruntime(shared_dir, case_name):
-    if case_name == "none":
-        pytest.skip("no external cases")
-    d = shared_dir / "external" / case_name
+@pytest.mark.parametrize("case_name", EXTERNAL_CASES)
+def test_external_models_load_and_agree_with_onnxruntime(external_dir, case_name):
+    d = external_dir / case_name
     c = nets.OnnxController(d / "controller.onnx", 2, 1)
     V = nets.OnnxLyapunov(d / "lyapunov.onnx", 2)
     x = _x(2, B=1000, scale=3.0 if "path" in case_name else 12.0)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import EXTERNAL_CASES, SHARED
+from conftest import EXTERNAL, EXTERNAL_CASES
 
 from lyapverify.errors import ModelError, SpecError
 from lyapverify.export import run_onnxruntime, to_onnx
@@ -174,9 +174,7 @@ def test_onnx_export_of_plant(name, tmp_path):
 # the external cases' dynamics (reference.py's numpy formulas, float64)
 # --------------------------------------------------------------------------------------
 def _reference_module():
-    spec = importlib.util.spec_from_file_location(
-        "ext_reference", SHARED / "external" / "reference.py"
-    )
+    spec = importlib.util.spec_from_file_location("ext_reference", EXTERNAL / "reference.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -199,11 +197,9 @@ def _our_system(case):
     return get_system("path_tracking", params)
 
 
-@pytest.mark.parametrize("case_name", EXTERNAL_CASES or ["none"])
-def test_matches_external_reference_dynamics(shared_dir, case_name):
-    if case_name == "none":
-        pytest.skip("no external cases")
-    case = json.loads((shared_dir / "external" / case_name / "case.json").read_text())
+@pytest.mark.parametrize("case_name", EXTERNAL_CASES)
+def test_matches_external_reference_dynamics(external_dir, case_name):
+    case = json.loads((external_dir / case_name / "case.json").read_text())
     ref = _reference_module()
     s = _our_system(case).double()
     rng = np.random.default_rng(3)
@@ -245,13 +241,11 @@ def test_onnx_plant_roundtrip_and_shape_errors(tmp_path):
         OnnxPlant(single)
 
 
-@pytest.mark.parametrize("case_name", [c for c in EXTERNAL_CASES if "small" not in c] or ["none"])
-def test_external_dynamics_onnx_equals_builtin(shared_dir, case_name):
-    if case_name == "none":
-        pytest.skip("no external cases")
+@pytest.mark.parametrize("case_name", [c for c in EXTERNAL_CASES if "small" not in c])
+def test_external_dynamics_onnx_equals_builtin(external_dir, case_name):
     from lyapverify.systems.onnx_plant import OnnxPlant
 
-    d = shared_dir / "external" / case_name
+    d = external_dir / case_name
     case = json.loads((d / "case.json").read_text())
     plant = OnnxPlant(d / "dynamics.onnx")
     s = _our_system(case)

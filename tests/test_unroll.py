@@ -144,16 +144,12 @@ def test_onnx_export_agrees_with_onnxruntime_and_simulation(name, M, sigma, tmp_
     )
 
 
-@pytest.mark.parametrize(
-    "case_name", [c for c in EXTERNAL_CASES if c.startswith("pendulum")] or ["none"]
-)
-def test_external_case_condition_holds_on_samples(shared_dir, case_name):
+@pytest.mark.parametrize("case_name", [c for c in EXTERNAL_CASES if c.startswith("pendulum")])
+def test_external_case_condition_holds_on_samples(external_dir, case_name):
     """Yang's M=1 certificates through our graph: no sampled counterexample at their rho."""
-    if case_name == "none":
-        pytest.skip("no external cases")
     from lyapverify.systems.onnx_plant import OnnxPlant
 
-    d = shared_dir / "external" / case_name
+    d = external_dir / case_name
     case = json.loads((d / "case.json").read_text())
     plant = OnnxPlant(d / "dynamics.onnx")
     c = nets.OnnxController(d / "controller.onnx", 2, 1)
@@ -181,7 +177,7 @@ def test_external_case_condition_holds_on_samples(shared_dir, case_name):
 @pytest.mark.parametrize("name", ["pendulum", "path_tracking", "quadrotor2d"])
 def test_bound_engine_loads_the_condition(name, tmp_path):
     """The bound engine's graph loader accepts the unrolled graph, as a module and as ONNX."""
-    from lyapverify.bounds.graph import load_graph
+    from lyapverify.bounds import load_graph
 
     s, cond = _condition(
         name, 3 if name != "quadrotor2d" else 2, SIGMA3 if name != "quadrotor2d" else (0.4, 1.6)

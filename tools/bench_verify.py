@@ -2,8 +2,10 @@
 """Benchmark the verifier on the external cases against alpha-beta-CROWN's measured times.
 
     python tools/bench_verify.py [--repeat 3] [--cases pendulum_state_feedback,...] [--json OUT]
+                                 [--cases-dir DIR]
 
-For each of the six cases in ``../shared/external`` (M = 1, the case's rho, tolerance 1e-6 as
+For each case in ``--cases-dir`` (default ``tests/data/external``: the six external cases, one
+folder each with ``case.json`` and its ONNX files; M = 1, the case's rho, tolerance 1e-6 as
 alpha-beta-CROWN used, alpha = kappa, the case's origin hole) and for the pendulum case at
 M = 2 (sigma 0.4, 1.6) and M = 3 (sigma 0.3, 1.5, 1.2) at rho 672 and 700, a spec is written
 to a temporary folder (the external files are referenced where they lie, never copied) and
@@ -32,18 +34,13 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+EXTERNAL = REPO / "tests" / "data" / "external"
 MULTISTEP = [
     (2, [0.4, 1.6], 672.0),
     (3, [0.3, 1.5, 1.2], 672.0),
     (2, [0.4, 1.6], 700.0),
     (3, [0.3, 1.5, 1.2], 700.0),
 ]
-
-
-def shared_dir() -> Path | None:
-    env = os.environ.get("LYAPVERIFY_SHARED")
-    p = Path(env) if env else REPO.parent / "shared"
-    return p if (p / "external").is_dir() else None
 
 
 def external_spec(case_dir: Path, M: int = 1, sigma=None, rho=None, extra: str = "") -> str:
@@ -95,13 +92,23 @@ def main() -> int:
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all)")
     ap.add_argument("--no-multistep", action="store_true", help="skip the M = 2, 3 runs")
     ap.add_argument("--json", type=Path, default=None, help="write the table as JSON here")
+    ap.add_argument(
+        "--cases-dir",
+        type=Path,
+        default=EXTERNAL,
+        help="folder holding one folder per case (default: tests/data/external)",
+    )
     a = ap.parse_args()
-    sd = shared_dir()
-    if sd is None:
-        print("bench_verify: ../shared/external is absent; nothing to benchmark", file=sys.stderr)
+    if not a.cases_dir.is_dir():
+        print(f"bench_verify: {a.cases_dir} is not a folder; nothing to benchmark", file=sys.stderr)
         return 2
     names = a.cases.split(",") if a.cases else None
-    todo = jobs(sd / "external", names)
+    todo = jobs(a.cases_dir, names)
+    if not todo:
+        print(
+            f"bench_verify: no case.json under {a.cases_dir}; nothing to benchmark", file=sys.stderr
+        )
+        return 2
     if a.no_multistep:
         todo = [j for j in todo if j[2] == 1]
     abcrown = os.environ.get("ABCROWN_CMD")

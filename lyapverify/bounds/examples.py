@@ -5,9 +5,9 @@
   (eq:verifier_condition), controller 2-8-8-8-1 LeakyReLU(0.01) clamped to +-6,
   ``V = |phi(x) - phi(0)| + 0.01 ||x||^2`` with phi 2-16-16-8-1 LeakyReLU(0.01), and the
   Appendix F pendulum (explicit Euler, dt = 0.05).
-- :class:`PathTrackingQuadratic`: path tracking (dynamics of ``../shared/external``'s cases:
-  ``f = [v sin(th), v u / L - cos(th) / (R / v - sin(th))]``), ReLU controller clamped to
-  +-0.84, quadratic ``V = x^T P x``; outputs ``[F, x_{k+1..k+M}]``.
+- :class:`PathTrackingQuadratic`: path tracking (dynamics of the external cases in
+  ``tests/data/external``: ``f = [v sin(th), v u / L - cos(th) / (R / v - sin(th))]``),
+  ReLU controller clamped to +-0.84, quadratic ``V = x^T P x``; outputs ``[F, x_{k+1..k+M}]``.
 - :class:`TanhBilinear`: tanh/sigmoid layers with bilinear terms (products of bounded tensors).
 
 These do not depend on the product's unroll module; they only exercise the engine.

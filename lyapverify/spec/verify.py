@@ -384,10 +384,11 @@ def case_dir_spec(
     extra: str = "",
 ) -> str:
     """The YAML text of a ``verify`` spec for a case directory in the exchange layout of
-    ``../shared/external`` (``case.json`` + ``dynamics.onnx``, ``controller.onnx``,
-    ``lyapunov.onnx``), e.g. a pair trained by another group. The paths point into
-    ``case_dir``; tolerance 1e-6 as alpha-beta-CROWN uses; ``extra`` is appended verbatim
-    (more top-level keys, e.g. ``"verifier: {timeout: 300}\\n"``)."""
+    the external cases in ``tests/data/external`` (``case.json`` + ``dynamics.onnx``,
+    ``controller.onnx``, ``lyapunov.onnx``), e.g. a pair trained by another group.
+    ``case_dir`` is required (there is no default location); the spec's paths point into
+    it. Tolerance 1e-6 as alpha-beta-CROWN uses; ``extra`` is appended verbatim (more
+    top-level keys, e.g. ``"verifier: {timeout: 300}\\n"``)."""
     import json
     from pathlib import Path
 
