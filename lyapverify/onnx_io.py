@@ -115,7 +115,7 @@ def check_io(
 def torch_module(model: onnx.ModelProto | str | Path, where: str) -> nn.Module:
     """A differentiable torch module evaluating the ONNX graph (the bound engine's loader,
     so an unsupported operator is reported here, naming op type, node and file)."""
-    from lyapverify.bounds.graph import load_graph  # the bound engine's parser
+    from lyapverify.bounds.loader import load_graph  # the bound engine's parser
     from lyapverify.errors import UnsupportedOperatorError
 
     try:

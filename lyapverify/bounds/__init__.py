@@ -21,7 +21,8 @@ from lyapverify.bounds.engine import (
     Intermediate,
     compute_bounds,
 )
-from lyapverify.bounds.graph import Graph, GraphModule, load_graph
+from lyapverify.bounds.graph import Graph, GraphModule
+from lyapverify.bounds.loader import load_graph
 
 __all__ = [
     "AlphaState",

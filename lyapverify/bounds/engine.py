@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 from lyapverify.bounds.crown import Alpha, Propagation, alpha_init, alpha_layout
-from lyapverify.bounds.graph import Graph, load_graph
+from lyapverify.bounds.graph import Graph
+from lyapverify.bounds.loader import load_graph
 from lyapverify.bounds.plan import Plan, compile_plan
 from lyapverify.errors import UserError
 

@@ -1,6 +1,6 @@
 """ONNX model -> internal graph IR, and :class:`GraphModule` (the graph as a torch module).
 
-``load_graph(model)`` accepts an ``.onnx`` path, an ``onnx.ModelProto`` or a ``torch.nn.Module``
+``parse_graph(model)`` (and the validating ``lyapverify.bounds.loader.load_graph``) accepts an ``.onnx`` path, an ``onnx.ModelProto`` or a ``torch.nn.Module``
 (exported first at opset 17 with ``dynamo=False, do_constant_folding=False`` and a dynamic batch
 axis; its ONNX initializers are then bound to the module's live parameters/buffers by name, so
 bounds follow the weights after an optimiser step).
@@ -235,36 +235,20 @@ class GraphModule(torch.nn.Module):
 # loading
 
 
-def load_graph(
+def parse_graph(
     model,
     *,
     input_shapes=None,
     example_inputs=None,
 ) -> Graph:
-    """Load and validate a model as a :class:`Graph`.
+    """Parse a model into a :class:`Graph` (operators checked against the evaluator's table;
+    the bound rules are checked by :func:`lyapverify.bounds.loader.load_graph`).
 
-    Args:
-        model: ``.onnx`` path (str/Path), ``onnx.ModelProto``, ``torch.nn.Module`` or a
-            :class:`Graph` (returned as is).
-        input_shapes: per-sample input shapes (batch excluded), one per graph input: a tuple of
-            ints for a single input, a list of tuples, or a dict name -> tuple. Needed for a
-            module without ``example_inputs`` and for ONNX inputs whose feature dims are symbolic.
-        example_inputs: for a module: a tensor or tuple of tensors (batch-leading) to export with.
-
-    Raises:
-        ModelError: unreadable model, symbolic feature dims, a value that mixes the batch axis.
-        UnsupportedOperatorError: an operator (or usage of one) the bound engine has no rule for.
+    Arguments as :func:`lyapverify.bounds.loader.load_graph`.
     """
     if isinstance(model, Graph):
         return model
-    graph = _load(model, input_shapes, example_inputs)
-    # every node must also have a bound rule (e.g. Pow needs exponent 1, 2, 0.5 or -1):
-    # compiling the bound plan once here raises UnsupportedOperatorError at load time
-    from lyapverify.bounds.plan import compile_plan
-
-    with torch.no_grad():
-        compile_plan(graph)
-    return graph
+    return _load(model, input_shapes, example_inputs)
 
 
 def _load(model, input_shapes, example_inputs) -> Graph:

@@ -39,7 +39,7 @@ FLOAT_TYPES = {1, 10, 11, 16}
 INT64_MAX = 2**63 - 1
 
 
-def _ints(t) -> list[int]:
+def ints(t) -> list[int]:
     """A constant int tensor / list / scalar as a list of Python ints."""
     if t is None:
         return []
@@ -205,7 +205,7 @@ def op_softplus(node, x):
     return [torch.nn.functional.softplus(x[0])]
 
 
-def _clip_bounds(node, x):
+def clip_bounds(node, x):
     lo = x[1] if len(x) > 1 else None
     hi = x[2] if len(x) > 2 else None
     if lo is None and "min" in node.attrs:  # opset < 11
@@ -217,7 +217,7 @@ def _clip_bounds(node, x):
 
 def op_clip(node, x):
     y = x[0]
-    lo, hi = _clip_bounds(node, x)
+    lo, hi = clip_bounds(node, x)
     if lo is not None:
         y = torch.maximum(y, _same_float(lo, y))
     if hi is not None:
@@ -251,7 +251,7 @@ def op_softmax(node, x):
 
 def _reduce_axes(node, x):
     if len(x) > 1 and x[1] is not None:
-        axes = _ints(x[1])
+        axes = ints(x[1])
     else:
         axes = [int(a) for a in node.attrs.get("axes", [])]
     return axes
@@ -292,9 +292,9 @@ def op_concat(node, x):
 
 def op_slice(node, x):
     data = x[0]
-    starts, ends = _ints(x[1]), _ints(x[2])
-    axes = _ints(x[3]) if len(x) > 3 and x[3] is not None else list(range(len(starts)))
-    steps = _ints(x[4]) if len(x) > 4 and x[4] is not None else [1] * len(starts)
+    starts, ends = ints(x[1]), ints(x[2])
+    axes = ints(x[3]) if len(x) > 3 and x[3] is not None else list(range(len(starts)))
+    steps = ints(x[4]) if len(x) > 4 and x[4] is not None else [1] * len(starts)
     y = data
     for s, e, a, st in zip(starts, ends, axes, steps, strict=True):
         a = a + data.dim() if a < 0 else a
@@ -344,7 +344,7 @@ def op_reshape(node, x):
     f = _feat(node)
     if f is not None:
         return [x[0].reshape((x[0].shape[0],) + f)]
-    tgt = _reshape_target(x[0], _ints(x[1]), node.attrs.get("allowzero", 0))
+    tgt = _reshape_target(x[0], ints(x[1]), node.attrs.get("allowzero", 0))
     return [x[0].reshape(tgt)]
 
 
@@ -362,7 +362,7 @@ def op_squeeze(node, x):
     f = _feat(node)
     if f is not None:
         return [x[0].reshape((x[0].shape[0],) + f)]
-    axes = _ints(x[1]) if len(x) > 1 and x[1] is not None else node.attrs.get("axes")
+    axes = ints(x[1]) if len(x) > 1 and x[1] is not None else node.attrs.get("axes")
     if axes is None or len(axes) == 0:
         return [x[0].squeeze()]
     y = x[0]
@@ -375,7 +375,7 @@ def op_unsqueeze(node, x):
     f = _feat(node)
     if f is not None:
         return [x[0].reshape((x[0].shape[0],) + f)]
-    axes = _ints(x[1]) if len(x) > 1 and x[1] is not None else list(node.attrs.get("axes", []))
+    axes = ints(x[1]) if len(x) > 1 and x[1] is not None else list(node.attrs.get("axes", []))
     r = x[0].dim() + len(axes)
     y = x[0]
     for a in sorted(a + r if a < 0 else a for a in axes):
@@ -394,7 +394,7 @@ def op_expand(node, x):
     f = _feat(node)
     if f is not None:
         return [x[0].expand((x[0].shape[0],) + f)]
-    shape = _ints(x[1])
+    shape = ints(x[1])
     d = x[0]
     r = max(d.dim(), len(shape))
     ds = [1] * (r - d.dim()) + list(d.shape)
@@ -408,7 +408,7 @@ def op_tile(node, x):
     if f is not None:
         reps = [int(a // b) for a, b in zip(f, x[0].shape[1:], strict=True)]
         return [x[0].repeat([1] + reps)]
-    return [x[0].repeat(_ints(x[1]))]
+    return [x[0].repeat(ints(x[1]))]
 
 
 def op_shape(node, x):
@@ -423,7 +423,7 @@ def op_constant_of_shape(node, x):
     val = node.attrs.get("value")
     if val is None:
         val = torch.zeros(1, dtype=torch.float32)
-    return [torch.full(_ints(x[0]), val.reshape(-1)[0].item(), dtype=val.dtype)]
+    return [torch.full(ints(x[0]), val.reshape(-1)[0].item(), dtype=val.dtype)]
 
 
 def op_cast(node, x):
@@ -441,7 +441,7 @@ def op_dropout(node, x):
 def op_split(node, x):
     axis = int(node.attrs.get("axis", 0))
     if len(x) > 1 and x[1] is not None:
-        sizes = _ints(x[1])
+        sizes = ints(x[1])
     elif "split" in node.attrs:
         sizes = [int(s) for s in node.attrs["split"]]
     else:

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from lyapverify.bounds.graph import BATCH, CONST, DATA, PARAM, Graph, Node
-from lyapverify.bounds.onnx_ops import _clip_bounds, _ints, run_node
+from lyapverify.bounds.onnx_ops import clip_bounds, run_node
 from lyapverify.bounds.ops_bilinear import Bilinear
 from lyapverify.bounds.ops_piecewise import Abs, Clip, ReluFamily
 from lyapverify.bounds.ops_smooth import Exp, Reciprocal, Sin, Softplus, Sqrt, Square, SShaped
@@ -425,7 +425,7 @@ class _Compiler:
     def lower_clip(self, nd: Node):
         x = nd.inputs[0]
         ins = [self.env.get(i) if i else None for i in nd.inputs]
-        lo, hi = _clip_bounds(nd, [None] + ins[1:])
+        lo, hi = clip_bounds(nd, [None] + ins[1:])
         f = self.feat[x]
         d = int(np.prod(f)) if f else 1
         out = nd.outputs[0]
@@ -779,4 +779,4 @@ def compile_plan(graph: Graph, dtype=torch.float32, device="cpu") -> Plan:
     return comp.compile()
 
 
-__all__ = ["Expr", "Plan", "compile_plan", "CONST", "DATA", "BATCH", "_ints"]
+__all__ = ["Expr", "Plan", "compile_plan", "CONST", "DATA", "BATCH"]
