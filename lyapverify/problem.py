@@ -2,7 +2,9 @@
 
 :class:`VerificationProblem` holds everything eq:verifier_condition needs;
 :func:`problem_from_spec` builds one from a validated :class:`VerifySpec`, checking every
-model file against the system (one-line :class:`ModelError` / :class:`SpecError`).
+model file against the system (one-line :class:`ModelError` / :class:`SpecError`) and
+refusing an equilibrium that is not one (:func:`check_plant_equilibrium`,
+:func:`check_controller_equilibrium`), all before any work starts.
 :meth:`VerificationProblem.condition_module` gives the graph the verifier proves.
 """
 
@@ -260,7 +262,9 @@ def problem_from_spec(spec: Any, base_dir: str | Path | None = None) -> Verifica
     """Build the problem of a validated :class:`lyapverify.spec.verify.VerifySpec`.
 
     Paths were resolved against the spec's folder at validation (``base_dir`` is accepted for
-    symmetry with other tasks and unused). Raises one-line ``SpecError`` / ``ModelError``.
+    symmetry with other tasks and unused). Raises one-line ``SpecError`` / ``ModelError``,
+    among them a ``SpecError`` when ``(x*, u*)`` is not an equilibrium of the plant or the
+    controller does not give ``u*`` at ``x*``.
     """
     where = getattr(spec, "spec_file", "spec")
     system = _build_system(spec, where)
@@ -277,7 +281,9 @@ def problem_from_spec(spec: Any, base_dir: str | Path | None = None) -> Verifica
         upper = torch.as_tensor(spec.domain.upper, dtype=torch.get_default_dtype())
     else:
         lower, upper = system.domain_lower.clone(), system.domain_upper.clone()
+    check_plant_equilibrium(system, _plant_field(spec, where))
     controller = _build_controller(spec, system, where)
+    check_controller_equilibrium(controller, system, *_controller_fields(spec, where))
     lyapunov = _build_lyapunov(spec, system, where)
     cond = spec.condition
     problem = VerificationProblem(
@@ -295,6 +301,132 @@ def problem_from_spec(spec: Any, base_dir: str | Path | None = None) -> Verifica
     )
     problem.notes.extend(sanity_notes(problem))
     return problem
+
+
+# --------------------------------------------------------------------------------------
+# the equilibrium
+# --------------------------------------------------------------------------------------
+EQUILIBRIUM_RTOL = 1e-5  # the residuals may be this much of max(1, |x*|, |u*|)
+
+
+def equilibrium_tolerance(system: System) -> float:
+    """``EQUILIBRIUM_RTOL * max(1, max_i |x*_i|, max_j |u*_j|)``: the largest residual
+    ``|f(x*, u*) - x*|`` or ``|pi(x*) - u*|`` (max abs) taken for rounding."""
+    scale = max(1.0, float(system.x_eq.abs().max()), float(system.u_eq.abs().max()))
+    return EQUILIBRIUM_RTOL * scale
+
+
+def _eval_float64(module: nn.Module, inputs: tuple[torch.Tensor, ...], what: str, where: str):
+    """``module(*inputs)`` in float64 on a copy where the module allows it, else in its own
+    dtype; returned in float64. A module that cannot be evaluated is a ``ModelError``."""
+    with torch.no_grad():
+        try:
+            m64 = copy.deepcopy(module).to(torch.float64)
+            return m64(*(t.to(torch.float64) for t in inputs))
+        except Exception:  # e.g. a graph with a fixed float32 cast: use its own dtype below
+            pass
+        try:
+            return module(*inputs).to(torch.float64)
+        except Exception as err:
+            raise ModelError(
+                f"cannot evaluate the {what} at the equilibrium: {err}", where=where
+            ) from None
+
+
+def _vec(t: torch.Tensor) -> str:
+    return "[" + ", ".join(f"{float(v):.6g}" for v in t.reshape(-1)) + "]"
+
+
+def _at(system: System) -> str:
+    return f"x* = {_vec(system.x_eq)}, u* = {_vec(system.u_eq)}"
+
+
+def plant_residual(system: System) -> float:
+    """``max_i |f(x*, u*)_i - x*_i|`` in float64 where the plant allows
+    (eq:controlled_system at the equilibrium)."""
+    x, u = system.x_eq.reshape(1, -1), system.u_eq.reshape(1, -1)
+    fx = _eval_float64(system, (x, u), "plant", str(getattr(system, "path", "system")))
+    return float((fx - x.to(torch.float64)).abs().max())
+
+
+def controller_residual(controller: nn.Module, system: System, where: str) -> float:
+    """``max_j |pi(x*)_j - u*_j|`` in float64 where the controller allows."""
+    x, u = system.x_eq.reshape(1, -1), system.u_eq.reshape(1, -1)
+    ux = _eval_float64(controller, (x,), "controller", where)
+    if ux.shape != u.shape:
+        raise ModelError(
+            f"controller gives {tuple(ux.shape)} at x*, expected {tuple(u.shape)}", where=where
+        )
+    return float((ux - u.to(torch.float64)).abs().max())
+
+
+def check_plant_equilibrium(system: System, field: str) -> None:
+    """Refuse ``(x*, u*)`` unless ``|f(x*, u*) - x*| <= equilibrium_tolerance`` (max abs):
+    a one-line ``SpecError`` at ``field`` with the residual."""
+    r, tol = plant_residual(system), equilibrium_tolerance(system)
+    if not r <= tol:  # NaN fails too
+        raise SpecError(
+            f"f(x*, u*) - x* = {r:.3g} (max abs) at {_at(system)}: not an equilibrium of the "
+            f"plant (tolerance {tol:.3g})",
+            where=field,
+        )
+
+
+def check_controller_equilibrium(
+    controller: nn.Module, system: System, field: str, limits_field: str | None
+) -> None:
+    """Refuse a controller unless ``|pi(x*) - u*| <= equilibrium_tolerance`` (max abs): a
+    one-line ``SpecError`` with the residual at ``field``, or at ``limits_field`` when the
+    controller saturates (a ``K`` or state-dict controller) and ``u*`` lies outside the
+    control limits, where it can never give ``u*``."""
+    r, tol = controller_residual(controller, system, field), equilibrium_tolerance(system)
+    if r <= tol:
+        return
+    lo, up = system.u_lower.reshape(-1), system.u_upper.reshape(-1)
+    u = system.u_eq.reshape(-1)
+    if limits_field is not None and not bool(((u >= lo - tol) & (u <= up + tol)).all()):
+        raise SpecError(
+            f"u* = {_vec(u)} lies outside the control limits u_lower = {_vec(lo)}, "
+            f"u_upper = {_vec(up)}, so the "
+            f"saturated controller gives pi(x*) - u* = {r:.3g} (max abs) (tolerance {tol:.3g})",
+            where=limits_field,
+        )
+    raise SpecError(
+        f"pi(x*) - u* = {r:.3g} (max abs) at {_at(system)}: the controller does not hold the "
+        f"equilibrium (tolerance {tol:.3g})",
+        where=field,
+    )
+
+
+def _plant_field(spec: Any, where: str) -> str:
+    """The spec field a plant residual is charged to: for an ONNX plant ``system.x_eq``
+    (the point claimed to be fixed), or ``system.u_eq`` when the spec gives ``u_eq`` and
+    leaves ``x_eq`` at its default 0; for a built-in plant its ``system.params`` (or
+    ``system.name`` when none are given). The message always shows both x* and u*."""
+    s = spec.system
+    if s.onnx is not None:
+        key = "u_eq" if s.u_eq is not None and s.x_eq is None else "x_eq"
+        return f"{where}: system.{key}"
+    return f"{where}: system.{'params' if s.params else 'name'}"
+
+
+def _controller_fields(spec: Any, where: str) -> tuple[str, str | None]:
+    """``(field, limits_field)`` for :func:`check_controller_equilibrium`: the field that
+    loaded the controller (``controller.guard`` when a guard is attached, the only part of a
+    state-dict controller that can move pi(x*) inside the limits), and for the saturated
+    controllers lyapverify builds the field that sets u* (``system.u_eq`` or
+    ``system.params``)."""
+    c, s = spec.controller, spec.system
+    if c.onnx is not None:
+        return f"{where}: controller.onnx", None
+    if s.onnx is not None:
+        limits = f"{where}: system.u_eq"
+    else:
+        limits = f"{where}: system.{'params' if s.params else 'name'}"
+    if c.K is not None:
+        return f"{where}: controller.K", limits
+    key = "guard" if c.guard is not None else "state_dict"
+    return f"{where}: controller.{key}", limits
 
 
 def sanity_notes(problem: VerificationProblem) -> list[str]:

@@ -5,6 +5,11 @@ The graph is checked when loaded: two inputs and one output whose declared shape
 gives none), finite weights, and an evaluation on a probe batch. Anything wrong is a
 one-line :class:`ModelError` naming the file. ``x_eq`` defaults to 0, ``u_eq`` to 0,
 control limits to none.
+
+``(x_eq, u_eq)`` must be an equilibrium, ``f(x_eq, u_eq) = x_eq`` up to
+:func:`lyapverify.problem.equilibrium_tolerance`; a verify spec whose pair is not one is
+refused when its problem is built (:func:`lyapverify.problem.check_plant_equilibrium`),
+naming ``system.x_eq``, or ``system.u_eq`` where the spec gives only ``u_eq``.
 """
 
 from __future__ import annotations
