@@ -113,11 +113,14 @@ at ``z``, divided by varpi) to the identity above,
 - sum_j (b_j - c_j) l_j <= (a - 1 - alpha/varpi) x_0'Px_0 - x_0'(S_1 - alpha P)x_0/varpi``,
 negative for ``x_0 != 0`` (strictness as for Theorem 3.1 with S_1 > 0).
 For M = 1 it is eq:lmi_1step exactly (``a = 1/gamma``, ``b = varpi/(varpi + alpha)``), so
-it generalises Theorem 3.1 and, with ``sigma = (M, 0, ..., 0)`` among the candidates of
-the search, ``sigma: search`` is never worse than M = 1. Unlike section 5, the stacked LMI
-lets the residual trade the stage costs of *later* steps (``c_j > 0``) against the growth
-of ``x_0'S_0x_0``; it does improve on M = 1 (scalar example: 0.8090 -> 0.7515 at M = 2,
-sigma = (1, 1)). This is the method behind ``sound_gamma_bound``: it is a theorem about
+it generalises Theorem 3.1. So does ``sigma = (M, 0, ..., 0)`` (sum M): then ``c = (1, 0,
+...)``, the LMI is eq:lmi_1step in ``[x_0; u_0]`` and zero elsewhere, ``a(g) = 1/g``, and
+the closed-loop check has the same weights ``(1, 0, ...)``. ``sigma: search`` reports the
+better (checked) of its sigma and this one, whose certificate is the one-step one, so it
+is never worse than M = 1 (``sigma_source: theorem_3_1`` when that one wins). Unlike
+section 5, the stacked LMI lets the residual trade the stage costs of *later* steps
+(``c_j > 0``) against the growth of ``x_0'S_0x_0``; it does improve on M = 1 (scalar
+example: 0.8090 -> 0.7515 at M = 2, sigma = (1, 1)). This is the method behind ``sound_gamma_bound``: it is a theorem about
 *every* gamma > b (a continuum), with gamma-free LMIs, as in the paper.
 
 7. Value function alone (``value_function_gamma_bound``)
@@ -134,6 +137,9 @@ M, including M = 1: there is nothing to gain there.
 
 8. Checks: the LMI re-derived, then the exact closed loop
 ---------------------------------------------------------
+Every LMI is solved by the first solver of ``LMIBank.order`` that succeeds (the spec's
+``solver``, then the other installed SDP solvers, ``SDP_SOLVER_ORDER``); which one it was
+does not matter to soundness, because no solver's answer is trusted as it stands.
 The solver's ``alpha`` is not trusted: for the residual it returns (its PSD part), the
 largest ``S_1`` allowed by the section-6 LMI is a Schur complement and the largest alpha a
 generalized eigenvalue against P, both computed with numpy (``LMIBank.verified_alpha``);
@@ -168,6 +174,8 @@ __all__ = [
     "LMIResult",
     "LQRSolverError",
     "LQRSystemData",
+    "SDP_SOLVER_ORDER",
+    "SolveInfo",
     "Threshold",
     "ValueFunctionMethod",
     "check_certificate",
@@ -179,6 +187,7 @@ __all__ = [
     "published_fig2_sigmas",
     "run",
     "scan_threshold",
+    "sdp_solvers",
     "search_sigma",
     "spectral_radius",
 ]
@@ -215,7 +224,14 @@ def published_fig2_sigmas() -> list[list[float]]:
 
 
 class LQRSolverError(RuntimeError):
-    """A numerical solver (cvxpy backend or the Riccati solver) failed; status unknown."""
+    """A numerical solver (cvxpy backend or the Riccati solver) failed; status unknown.
+
+    ``failures``: one ``"SOLVER: reason"`` line per SDP solver that was tried.
+    """
+
+    def __init__(self, message: str, failures: Sequence[str] = ()):
+        super().__init__(message)
+        self.failures = list(failures)
 
 
 class LQRTimeout(RuntimeError):
@@ -632,24 +648,62 @@ class LMIResult:
     status: str
     unbounded: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    solver: str | None = None  # the solver whose answer this is
+    failures: list[str] = field(default_factory=list)  # "SOLVER: reason" of those that failed
+
+
+@dataclass
+class SolveInfo:
+    """Outcome of :meth:`LMIBank._solve`: the status, the solver that produced it, and
+    one ``"SOLVER: reason"`` line per solver tried before it."""
+
+    status: str
+    solver: str
+    failures: list[str]
+
+
+# Fallback order of the SDP solvers (section 8: whichever solves, only the re-derived alpha
+# and the closed-loop check are trusted). Installed conic solvers cvxpy lists with PSD
+# support that are not named here follow, alphabetically.
+SDP_SOLVER_ORDER: tuple[str, ...] = ("CLARABEL", "SCS", "MOSEK", "CVXOPT", "SDPA", "COPT")
+# cvxpy runs SCS for up to 1e6 iterations; on the printed (unbounded) LMIs that is ~40 s
+# for 3 states. A capped run ends "optimal_inaccurate", which the checks handle.
+_SOLVER_OPTIONS: dict[str, dict[str, Any]] = {"SCS": {"max_iters": 20_000}}
+
+
+def _accepts_psd(name: str) -> bool:
+    """Does cvxpy's conic interface of solver ``name`` take PSD constraints?"""
+    try:
+        from cvxpy.reductions.solvers.defines import SOLVER_MAP_CONIC
+
+        kinds = SOLVER_MAP_CONIC[name].SUPPORTED_CONSTRAINTS
+    except (ImportError, KeyError, AttributeError):
+        return False
+    return any(getattr(k, "__name__", "") in ("PSD", "SvecPSD") for k in kinds)
+
+
+def sdp_solvers() -> list[str]:
+    """Installed SDP-capable cvxpy solvers in fallback order (``SDP_SOLVER_ORDER`` first)."""
+    import cvxpy as cp
+
+    installed = set(cp.installed_solvers())
+    known = [s for s in SDP_SOLVER_ORDER if s in installed]
+    extra = sorted(s for s in installed - set(known) if _accepts_psd(s))
+    return known + extra
 
 
 def pick_solver(name: str) -> str:
-    """``auto`` -> CLARABEL, else SCS; a named solver must be installed."""
-    import cvxpy as cp
-
-    installed = cp.installed_solvers()
+    """The first solver to try: ``auto`` -> the first of :func:`sdp_solvers` (CLARABEL);
+    a named solver must be installed and accept SDPs."""
+    avail = sdp_solvers()
     if name == "auto":
-        for cand in ("CLARABEL", "SCS"):
-            if cand in installed:
-                return cand
+        if avail:
+            return avail[0]
+        raise UserError("no SDP solver is installed for cvxpy", where="solver")
+    if name not in avail:
         raise UserError(
-            f"no SDP solver available to cvxpy (installed: {', '.join(installed)})",
-            where="solver",
-        )
-    if name not in installed:
-        raise UserError(
-            f"{name} is not installed for cvxpy (installed: {', '.join(installed)})",
+            f"{name} is not an installed SDP solver for cvxpy "
+            f"(installed: {', '.join(avail) or 'none'})",
             where="solver",
         )
     return name
@@ -685,9 +739,12 @@ class LMIBank:
     Data are scaled by ``||P||`` (the LMIs are homogeneous, see section 3); ``varpi = 1``.
     """
 
-    def __init__(self, sys: LQRSystemData, solver: str):
+    def __init__(self, sys: LQRSystemData, solver: str, order: Sequence[str] | None = None):
+        """``solver`` is tried first, then the rest of ``order`` (default :func:`sdp_solvers`)."""
         self.sys = sys
         self.solver = solver
+        rest = sdp_solvers() if order is None else list(order)
+        self.order = [solver] + [s for s in rest if s != solver]
         self.scale = float(np.linalg.norm(sys.P, 2)) or 1.0
         self.Qn = sys.Q / self.scale
         self.Rn = sys.R / self.scale
@@ -696,27 +753,43 @@ class LMIBank:
         self.solves = 0
 
     # -- helpers --------------------------------------------------------------------------
-    def _solve(self, prob: Any, what: str, infeasible_ok: bool = False) -> str:
-        """Solve; a failure raises LQRSolverError (status unknown), except an infeasible
-        problem when ``infeasible_ok`` (a certificate that does not exist)."""
+    def _solve(
+        self, prob: Any, what: str, infeasible_ok: bool = False, fallback: bool = True
+    ) -> SolveInfo:
+        """Solve with ``self.order[0]``, then (``fallback``) each other solver of
+        ``self.order`` until one returns a usable status. An infeasible problem is a
+        result only when ``infeasible_ok`` (a certificate that does not exist). When none
+        succeeds: LQRSolverError naming ``what`` and every solver's reason (status unknown).
+        No answer is trusted here: the callers re-derive alpha and check on the closed loop.
+        """
+        failures: list[str] = []
+        for name in self.order if fallback else self.order[:1]:
+            try:
+                status = self._solve_with(prob, name, infeasible_ok)
+            except LQRSolverError as err:
+                failures.append(f"{name}: {err}")
+                continue
+            return SolveInfo(status, name, failures)
+        raise LQRSolverError(f"no solver solved {what} ({'; '.join(failures)})", failures)
+
+    def _solve_with(self, prob: Any, name: str, infeasible_ok: bool) -> str:
+        """One solver; its failure is LQRSolverError with a one-line reason."""
         import cvxpy as cp
 
         self.solves += 1
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "may be inaccurate": the status says so
-                prob.solve(solver=self.solver)
+                prob.solve(solver=name, **_SOLVER_OPTIONS.get(name, {}))
         except cp.error.SolverError as err:
-            raise LQRSolverError(f"{self.solver} failed on {what}: {err}") from None
+            raise LQRSolverError(_one_line(str(err))) from None
         except Exception as err:  # noqa: BLE001 - any backend failure is "unknown"
-            raise LQRSolverError(
-                f"{self.solver} failed on {what}: {type(err).__name__}: {err}"
-            ) from None
+            raise LQRSolverError(_one_line(f"{type(err).__name__}: {err}")) from None
         status = str(prob.status)
         if infeasible_ok and status in ("infeasible", "infeasible_inaccurate"):
             return status
         if status not in ("optimal", "optimal_inaccurate"):
-            raise LQRSolverError(f"{self.solver} returned status {status!r} on {what}")
+            raise LQRSolverError(f"returned status {status!r}")
         return status
 
     def _blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -755,9 +828,12 @@ class LMIBank:
         prob = cp.Problem(cp.Maximize(s), cons)
         return prob, {"w": w, "S0": S[0], "alpha": alpha, "s": s}
 
-    def published(self, sigma: Sequence[float], mode: str = "published") -> LMIResult:
+    def published(
+        self, sigma: Sequence[float], mode: str = "published", fallback: bool = True
+    ) -> LMIResult:
         """Theorem 4.3 exactly as printed: ``mode="published"`` (PSD constraints) or
-        ``"published-elementwise"`` (entrywise constraints, as the authors' code)."""
+        ``"published-elementwise"`` (entrywise constraints, as the authors' code).
+        ``fallback``: try the other solvers of ``order`` when the first fails."""
         if mode not in ("published", "published-elementwise"):
             raise ValueError(f"unknown mode {mode!r}")
         M = len(sigma)
@@ -769,9 +845,11 @@ class LMIBank:
         # entrywise constraints can be infeasible (e.g. Q with a negative entry): then the
         # elementwise reading certifies nothing; the PSD problems are feasible at S = 0.
         ew = mode == "published-elementwise"
-        status = self._solve(prob, f"Theorem 4.3 LMIs ({mode}, M={M})", infeasible_ok=ew)
-        if status.startswith("infeasible"):
-            return LMIResult(None, None, None, status)
+        info = self._solve(prob, f"Theorem 4.3 LMIs ({mode}, M={M})", ew, fallback)
+        if info.status.startswith("infeasible"):
+            return LMIResult(
+                None, None, None, info.status, solver=info.solver, failures=info.failures
+            )
         s = float(v["s"].value)
         unbounded = s >= _ALPHA_CAP * (1 - 1e-6)
         bound = 0.0 if unbounded else (1.0 / s if s > 0 else None)
@@ -781,8 +859,10 @@ class LMIBank:
             bound,
             self.scale * np.asarray(v["S0"].value),
             float(v["alpha"].value[0]),
-            status,
+            info.status,
             unbounded,
+            solver=info.solver,
+            failures=info.failures,
         )
 
     # -- corrected per-step (section 5) ---------------------------------------------------
@@ -810,7 +890,7 @@ class LMIBank:
         cons.append(s <= _ALPHA_CAP)
         return cp.Problem(cp.Maximize(s), cons), {"w": w, "S0": S[0], "alpha": alpha, "s": s}
 
-    def corrected_per_step(self, sigma: Sequence[float]) -> LMIResult:
+    def corrected_per_step(self, sigma: Sequence[float], fallback: bool = True) -> LMIResult:
         """Section 5: Theorem 4.3 with defects (a)-(c) fixed in its per-step structure."""
         M = len(sigma)
         key = ("per-step", M)
@@ -818,12 +898,13 @@ class LMIBank:
             self._problems[key] = self._build_per_step(M)
         prob, v = self._problems[key]
         v["w"].value = _weights(sigma)
-        status = self._solve(prob, f"corrected per-step LMIs (M={M})")
+        info = self._solve(prob, f"corrected per-step LMIs (M={M})", fallback=fallback)
         s = float(v["s"].value)
         bound = 1.0 / s if s > 0 else None
         if bound is not None and bound >= 1.0 - 1e-7:
             bound = None  # certifies nothing in (0, 1): the Proposition of section 5
-        return LMIResult(bound, self.scale * np.asarray(v["S0"].value), None, status)
+        S0 = self.scale * np.asarray(v["S0"].value)
+        return LMIResult(bound, S0, None, info.status, solver=info.solver, failures=info.failures)
 
     # -- sound, telescoped (section 6) ----------------------------------------------------
     def _stacked(self, M: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -859,8 +940,10 @@ class LMIBank:
         cons.append(alpha <= _ALPHA_CAP)
         return cp.Problem(cp.Maximize(alpha), cons), {"w": w, "c": c, "S0": S0, "alpha": alpha}
 
-    def sound(self, sigma: Sequence[float]) -> LMIResult:
-        """Section 6: the telescoped multi-step LMI; ``M = 1`` is Theorem 3.1."""
+    def sound(self, sigma: Sequence[float], fallback: bool = True) -> LMIResult:
+        """Section 6: the telescoped multi-step LMI; ``M = 1`` is Theorem 3.1, and so is
+        ``sigma = (M, 0, ..., 0)`` (``c = (1, 0, ...)``: only the ``[x_0; u_0]`` block is
+        non-zero, and it is eq:lmi_1step; ``a(g) = 1/g``)."""
         M = len(sigma)
         key = ("sound", M)
         if key not in self._problems:
@@ -869,7 +952,7 @@ class LMIBank:
         w = _weights(sigma)
         v["w"].value = w
         v["c"].value = np.array([w[j:].sum() for j in range(M)])  # c_j = (1/M) sum_{i>j} sigma_i
-        status = self._solve(prob, f"sound multi-step LMI (M={M})")
+        info = self._solve(prob, f"sound multi-step LMI (M={M})", fallback=fallback)
         S0n = np.asarray(v["S0"].value)
         alpha_solver = max(0.0, float(v["alpha"].value))
         alpha = min(alpha_solver, self.verified_alpha(sigma, S0n))
@@ -878,8 +961,10 @@ class LMIBank:
             bound,
             self.scale * _psd_part(S0n),
             alpha,
-            status,
+            info.status,
             extra={"alpha_solver": alpha_solver},
+            solver=info.solver,
+            failures=info.failures,
         )
 
     def verified_alpha(self, sigma: Sequence[float], S0n: np.ndarray) -> float:
@@ -915,6 +1000,10 @@ class LMIBank:
             return math.inf  # P singular: no independent alpha; the closed-loop check decides
         G = Li @ S1 @ Li.T
         return max(0.0, float(np.linalg.eigvalsh(0.5 * (G + G.T)).min()))
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
 
 
 def _psd_part(S: np.ndarray) -> np.ndarray:
@@ -1060,6 +1149,61 @@ def _clamp_to_star(
     return None, f"bound {bound:.6g} below gamma_star {star:.6g}: refused"
 
 
+@dataclass
+class _SolverLog:
+    """Per report entry: the solver whose answer each LMI family uses (None: no solver
+    solved it), the ``"SOLVER: reason"`` lines of those that failed, the errors, and the
+    sigma search's candidates that needed a fallback or were solved by none."""
+
+    solvers: dict[str, str | None] = field(default_factory=dict)
+    failures: dict[str, list[str]] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)
+    search: dict[str, dict[str, int]] = field(default_factory=dict)
+    messages: dict[str, str] = field(default_factory=dict)  # why a family has no answer
+
+    def attempt(
+        self, key: str, fn: Callable[..., LMIResult], *args: Any, fatal: bool = True
+    ) -> LMIResult | None:
+        """``fn(*args)``, or None when no solver solved it (an error when ``fatal``)."""
+        try:
+            res = fn(*args)
+        except LQRSolverError as err:
+            self.solvers[key] = None
+            self.failures[key] = err.failures or [str(err)]
+            self.messages[key] = str(err)
+            if fatal:
+                self.errors.append(f"{key}: {err}")
+            return None
+        self.solvers[key] = res.solver
+        if res.failures:
+            self.failures[key] = res.failures
+        return res
+
+    def use(self, key: str, res: LMIResult) -> None:
+        """Family ``key`` reports ``res`` (solved elsewhere): its solver and failures."""
+        self.solvers[key] = res.solver
+        self.failures.pop(key, None)
+        self.messages.pop(key, None)
+        if res.failures:
+            self.failures[key] = list(res.failures)
+
+    def reason(self, key: str) -> str:
+        return self.messages.get(key, "no solver solved it")
+
+    def count_search(self, key: str, what: str) -> None:
+        counts = self.search.setdefault(key, {"fallback": 0, "unsolved": 0})
+        counts[what] += 1
+
+    def write(self, out: dict[str, Any]) -> None:
+        out["solvers"] = dict(self.solvers)
+        if self.failures:
+            out["solver_failures"] = {k: list(v) for k, v in self.failures.items()}
+        if self.search:
+            out["search_solver_failures"] = self.search
+        if self.errors:
+            out["error"] = "; ".join(self.errors)
+
+
 class _Runner:
     def __init__(self, spec: Any, ctx: Any):
         self.spec = spec
@@ -1075,6 +1219,7 @@ class _Runner:
         max_M = max([1] + [e.M for e in spec.multi_step])
         self.vf = ValueFunctionMethod(self.cache, max_M, spec.check_tol)
         self.star: float | None = None
+        self.one_step_res: LMIResult | None = None
 
     def checked(self, res: LMIResult, sigma: Sequence[float]) -> tuple[float | None, dict]:
         """Closed-loop check of an LMI certificate (section 8) -> (bound or None, check)."""
@@ -1094,10 +1239,19 @@ class _Runner:
     def _vf_objective(self, sigma: list[float]) -> float:
         return self.vf.approx_threshold(sigma)
 
-    def _lmi_objective(self, fn: Callable[[list[float]], LMIResult]) -> Callable:
+    def _lmi_objective(self, fn: Callable[..., LMIResult], key: str, log: _SolverLog) -> Callable:
+        """The sigma search's objective: the LMI bound, 2.0 when it certifies nothing or no
+        solver solved it (counted in ``log``, never an error: other sigmas remain)."""
+
         def obj(sigma: list[float]) -> float:
-            b = fn(sigma).gamma_bound
-            return b if b is not None else 2.0
+            try:
+                res = fn(sigma)
+            except LQRSolverError:
+                log.count_search(key, "unsolved")
+                return 2.0
+            if res.failures:
+                log.count_search(key, "fallback")
+            return res.gamma_bound if res.gamma_bound is not None else 2.0
 
         return obj
 
@@ -1117,83 +1271,125 @@ class _Runner:
         )
         return s
 
-    def entry(self, e: Any) -> dict[str, Any]:
+    def _value_function_entry(self, e: Any, search: bool) -> dict[str, Any]:
+        """Section 7 for one entry: no LMI, so no solver failure."""
         M = e.M
-        search = e.sigma == "search"
-        out: dict[str, Any] = {"M": M, "sigma_mode": "search" if search else "given"}
-        # value function (section 7): no LMI, so no solver failure
         if search:
-            vf_sigma = self._search(self._vf_objective, M, f"M={M} value function", 2)
+            sigma = self._search(self._vf_objective, M, f"M={M} value function", 2)
         else:
-            vf_sigma = list(e.sigma)
-        thr = self.value_function(vf_sigma, self.spec.gamma_tol)
-        vf_bound, reason = _clamp_to_star(thr.value, self.star, self.spec.gamma_tol)
-        vf_out: dict[str, Any] = {
-            "value_function_sigma": vf_sigma,
-            "value_function_gamma_bound": vf_bound,
+            sigma = list(e.sigma)
+        thr = self.value_function(sigma, self.spec.gamma_tol)
+        bound, reason = _clamp_to_star(thr.value, self.star, self.spec.gamma_tol)
+        out: dict[str, Any] = {
+            "value_function_sigma": sigma,
+            "value_function_gamma_bound": bound,
             **thr.as_dict("value_function_"),
         }
         if reason:
-            vf_out["value_function_refused"] = reason
-        try:
-            if search:
-                pub_sigma = self._search(
-                    self._lmi_objective(self.bank.published), M, f"M={M} published", 0
-                )
-                sound_sigma = self._search(
-                    self._lmi_objective(self.bank.sound), M, f"M={M} sound", 1
-                )
-            else:
-                pub_sigma = sound_sigma = list(e.sigma)
-            out["sigma"] = sound_sigma
-            # printed Theorem 4.3
-            pub = self.bank.published(pub_sigma)
-            pub_ew = self.bank.published(pub_sigma, "published-elementwise")
-            out["published_sigma"] = pub_sigma
-            out["published_gamma_bound"] = pub.gamma_bound
-            out["published_elementwise_gamma_bound"] = pub_ew.gamma_bound
-            if pub.gamma_bound is not None:
-                chk = check_certificate(
-                    self.cache, pub_sigma, pub.S0, pub.gamma_bound, self.spec.check_tol
-                )
-                below = (
-                    self.star is not None and pub.gamma_bound < self.star - 10 * self.spec.gamma_tol
-                )
-                out["published_below_gamma_star"] = below
-                out["published_check"] = chk.as_dict()
-                out["published_sound"] = (not below) and chk.passed
-            else:
-                out["published_below_gamma_star"] = False
-                out["published_check"] = {"passed": None, "reason": "certifies nothing in (0, 1)"}
-                out["published_sound"] = True  # claims nothing, so nothing false
-            # sound (section 6)
-            snd = self.bank.sound(sound_sigma)
-            out["sound_gamma_bound"], out["sound_check"] = self.checked(snd, sound_sigma)
-            out["sound_lmi_gamma_bound"] = snd.gamma_bound
-            out["sound_alpha"] = snd.alpha
-            # corrected per-step (section 5)
-            per = self.bank.corrected_per_step(sound_sigma)
-            out["corrected_per_step_gamma_bound"], _ = self.checked(per, sound_sigma)
-            out["solver_status"] = sorted({pub.status, pub_ew.status, snd.status, per.status})
-        except LQRSolverError as err:
-            out["error"] = str(err)
-            for key in ("published_gamma_bound", "published_sound", "sound_gamma_bound"):
-                out.setdefault(key, None)
-            out.setdefault("sigma", None if search else list(e.sigma))
+            out["value_function_refused"] = reason
+        return out
+
+    def _published_entry(
+        self, out: dict[str, Any], sigma: list[float], log: _SolverLog
+    ) -> list[LMIResult | None]:
+        """Printed Theorem 4.3 (PSD and entrywise), its soundness against gamma* and the
+        closed-loop check. Null fields (and an error) when no solver solved it."""
+        pub = log.attempt("published", self.bank.published, sigma)
+        ew = log.attempt(
+            "published_elementwise", self.bank.published, sigma, "published-elementwise"
+        )
+        out["published_sigma"] = sigma
+        out["published_gamma_bound"] = pub.gamma_bound if pub else None
+        out["published_elementwise_gamma_bound"] = ew.gamma_bound if ew else None
+        if pub is None:
+            out["published_below_gamma_star"] = None
+            out["published_check"] = {"passed": None, "reason": "not computed: no solver solved it"}
+            out["published_sound"] = None
+        elif pub.gamma_bound is not None:
+            chk = check_certificate(self.cache, sigma, pub.S0, pub.gamma_bound, self.spec.check_tol)
+            below = self.star is not None and pub.gamma_bound < self.star - 10 * self.spec.gamma_tol
+            out["published_below_gamma_star"] = below
+            out["published_check"] = chk.as_dict()
+            out["published_sound"] = (not below) and chk.passed
+        else:
+            out["published_below_gamma_star"] = False
+            out["published_check"] = {"passed": None, "reason": "certifies nothing in (0, 1)"}
+            out["published_sound"] = True  # claims nothing, so nothing false
+        return [pub, ew]
+
+    def _sound_entry(
+        self, out: dict[str, Any], sigma: list[float], search: bool, log: _SolverLog
+    ) -> LMIResult | None:
+        """Section 6 for one entry. With ``sigma: search`` the better checked bound of the
+        searched sigma and ``(M, 0, ..., 0)`` is reported; the latter is Theorem 3.1
+        (``LMIBank.sound``), so its certificate is the one-step one, re-checked with these
+        weights: a searched bound is never worse than Theorem 3.1."""
+        M = len(sigma)
+        res = log.attempt("sound", self.bank.sound, sigma, fatal=not search)
+        bound, chk = self._checked_or_missing(res, sigma)
+        source = "search" if search else "given"
+        one = self.one_step_res
+        if search and one is not None:
+            e1 = [float(M)] + [0.0] * (M - 1)
+            b1, chk1 = self.checked(one, e1)
+            if b1 is not None and (bound is None or b1 < bound):
+                if res is None:  # the searched sigma was a candidate no solver solved
+                    log.count_search("sound", "unsolved")
+                sigma, res, bound, chk, source = e1, one, b1, chk1, "theorem_3_1"
+                log.use("sound", one)
+        if res is None and search:  # the searched sigma unsolved, Theorem 3.1 no better
+            log.errors.append(f"sound: {log.reason('sound')}")
+        out["sigma"] = sigma
+        out["sigma_source"] = source
+        out["sound_gamma_bound"], out["sound_check"] = bound, chk
+        out["sound_lmi_gamma_bound"] = res.gamma_bound if res else None
+        out["sound_alpha"] = res.alpha if res else None
+        return res
+
+    def _checked_or_missing(
+        self, res: LMIResult | None, sigma: Sequence[float]
+    ) -> tuple[float | None, dict]:
+        if res is None:
+            return None, {"passed": None, "reason": "not computed: no solver solved it"}
+        return self.checked(res, sigma)
+
+    def entry(self, e: Any) -> dict[str, Any]:
+        """One ``multi_step`` entry. Each LMI family is solved (with solver fallback) on
+        its own: a family no solver solves is null, named in ``error``; the rest stand."""
+        M = e.M
+        search = e.sigma == "search"
+        out: dict[str, Any] = {"M": M, "sigma_mode": "search" if search else "given"}
+        vf_out = self._value_function_entry(e, search)
+        log = _SolverLog()
+        if search:
+            pub_obj = self._lmi_objective(self.bank.published, "published", log)
+            pub_sigma = self._search(pub_obj, M, f"M={M} published", 0)
+            snd_obj = self._lmi_objective(self.bank.sound, "sound", log)
+            sound_sigma = self._search(snd_obj, M, f"M={M} sound", 1)
+        else:
+            pub_sigma = sound_sigma = list(e.sigma)
+        results = self._published_entry(out, pub_sigma, log)
+        results.append(self._sound_entry(out, sound_sigma, search, log))
+        per = log.attempt("corrected_per_step", self.bank.corrected_per_step, out["sigma"])
+        out["corrected_per_step_gamma_bound"] = self.checked(per, out["sigma"])[0] if per else None
+        out["solver_status"] = sorted({r.status for r in [*results, per] if r is not None})
+        log.write(out)
         out.update(vf_out)
         return out
 
     def one_step(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        try:
-            res = self.bank.sound([1.0])  # = eq:lmi_1step (section 6, M = 1)
+        log = _SolverLog()
+        res = log.attempt("one_step", self.bank.sound, [1.0])  # = eq:lmi_1step (section 6, M = 1)
+        self.one_step_res = res
+        if res is not None:
             out["gamma_bound"], out["check"] = self.checked(res, [1.0])
             out["lmi_gamma_bound"] = res.gamma_bound
             out["alpha"] = res.alpha
             out["solver_status"] = res.status
-        except LQRSolverError as err:
+        else:
             out["gamma_bound"] = None
-            out["error"] = str(err)
+        log.write(out)
         thr = self.value_function([1.0], self.spec.gamma_tol)
         out["value_function_gamma_bound"], reason = _clamp_to_star(
             thr.value, self.star, self.spec.gamma_tol
@@ -1208,6 +1404,7 @@ class _Runner:
         rep: dict[str, Any] = {
             "status": "certified",
             "solver": self.solver,
+            "solver_order": list(self.bank.order),
             "dtype": "float64",
             "seed": self.seed,
             "gamma_grid": self.spec.gamma_grid,
@@ -1293,27 +1490,30 @@ def format_report_table(rep: dict[str, Any]) -> str:
             pub_note = "UNSOUND: below gamma*"
         elif e.get("published_sound") is False:
             pub_note = "UNSOUND: check failed"
+        sound_note = _chk(e.get("sound_check"))
+        if e.get("sigma_source") == "theorem_3_1":
+            sound_note = "sigma = (M, 0, ...): Theorem 3.1; " + sound_note
         rows += [
             [
                 M,
                 "published, PSD" + mode,
                 _fmt_sigma(e.get("published_sigma")),
                 _fmt(e.get("published_gamma_bound")),
-                pub_note,
+                _unsolved(e, "published") or pub_note,
             ],
             [
                 M,
                 "published, elementwise",
                 _fmt_sigma(e.get("published_sigma")),
                 _fmt(e.get("published_elementwise_gamma_bound")),
-                "reproduction only",
+                _unsolved(e, "published_elementwise") or "reproduction only",
             ],
             [
                 M,
                 "sound (corrected 4.3)" + mode,
                 _fmt_sigma(e.get("sigma")),
                 _fmt(e.get("sound_gamma_bound")),
-                _chk(e.get("sound_check")),
+                (_unsolved(e, "sound") or sound_note) + _fallback_note(e, "sound"),
             ],
             [
                 M,
@@ -1325,6 +1525,21 @@ def format_report_table(rep: dict[str, Any]) -> str:
         ]
     out = format_table(rows, ["M", "method", "sigma", "gamma >", "note"])
     return out + "\n('-' in 'gamma >': certifies nothing in (0, 1))"
+
+
+def _unsolved(e: dict[str, Any], key: str) -> str:
+    """The note of a row whose LMI no solver solved ('-' would read "certifies nothing")."""
+    solvers = e.get("solvers") or {}
+    return "NOT COMPUTED: no solver solved it" if key in solvers and solvers[key] is None else ""
+
+
+def _fallback_note(e: dict[str, Any], key: str) -> str:
+    solver = (e.get("solvers") or {}).get(key)
+    return (
+        f" [{solver} after a solver failure]"
+        if solver and key in e.get("solver_failures", {})
+        else ""
+    )
 
 
 def _star_note(rep: dict[str, Any]) -> str:

@@ -46,6 +46,17 @@ def oscillator() -> LQRSystemData:
     )
 
 
+def random_system(seed: int, n: int = 3) -> dict:
+    """The property tests' random system: ``A`` scaled normal, ``Q = C'C``, ``R = r I``."""
+    rng = np.random.default_rng(seed)
+    m = int(rng.integers(1, 3))
+    A = rng.normal(size=(n, n)) * rng.uniform(0.5, 1.6)
+    B = rng.normal(size=(n, m))
+    C = rng.normal(size=(n, n))
+    R = np.eye(m) * rng.uniform(0.3, 2.0)
+    return {"A": A.tolist(), "B": B.tolist(), "Q": (C.T @ C).tolist(), "R": R.tolist()}
+
+
 @pytest.fixture(scope="module")
 def sc():
     sys = scalar()
@@ -237,6 +248,69 @@ def test_sound_bound_scalar_gains_over_one_step(sc):
         assert check_certificate(cache, sigma, res.S0, res.gamma_bound, 1e-9).passed
     assert bank.sound([1.0, 1.0]).gamma_bound == pytest.approx(0.75146, abs=2e-4)
     assert bank.sound([2.0, 0.0]).gamma_bound == pytest.approx(PHI, abs=1e-5)
+
+
+def test_sound_lmi_with_first_step_weight_only_is_theorem_3_1():
+    """sigma = (M, 0, ..., 0) (sum M) reduces the section-6 LMI to eq:lmi_1step."""
+    for seed in (11, 12, 13):
+        sys = LQRSystemData.from_arrays(**random_system(seed, n=2))
+        bank = LMIBank(sys, lqr.pick_solver("auto"))
+        one = bank.sound([1.0]).gamma_bound
+        for M in (2, 3):
+            e1 = bank.sound([float(M)] + [0.0] * (M - 1)).gamma_bound
+            assert (one is None) == (e1 is None)
+            if one is not None:
+                assert e1 == pytest.approx(one, abs=1e-6)
+
+
+def test_searched_sound_bound_never_worse_than_theorem_3_1():
+    """sigma: search on random 3-state systems: the sound bound is <= Theorem 3.1's. On
+    seeds 27 and 36 sigma = (M, 0, ...) is optimal, and its own LMI solve lands ~1e-11
+    above the one-step solve: only the exact one-step certificate keeps "<=" true."""
+    for seed in (20, 27, 28, 36):
+        data = {
+            "task": "lqr",
+            "system": random_system(seed),
+            "multi_step": [{"M": 2, "sigma": "search"}, {"M": 4, "sigma": "search"}],
+            "search": {"grid": 5, "samples": 4, "refine": 4},
+            "gamma_grid": 60,
+        }
+        rep = run_spec_dict(data).report
+        assert rep["status"] == "certified", rep.get("message")
+        one = rep["one_step"]["gamma_bound"]
+        assert one is not None
+        for e in rep["multi_step"]:
+            assert e["sound_gamma_bound"] is not None and e["sound_gamma_bound"] <= one
+            assert e["sound_check"]["passed"] is True
+
+
+def test_bad_search_falls_back_to_theorem_3_1(monkeypatch):
+    """The search hands back a sigma whose sound bound is worse than Theorem 3.1 (on the
+    oscillator, uniform weights at M = 5): sigma = (M, 0, ...) is reported instead, with
+    the one-step bound and a closed-loop check for those weights."""
+    monkeypatch.setattr(lqr, "search_sigma", lambda obj, M, **kw: ([1.0] * M, 0.0, 1))
+    res = run_spec_dict(
+        {
+            "task": "lqr",
+            "system": {
+                "A": [[0.84, 0.86], [-0.86, 0.84]],
+                "B": [[0.0], [1.0]],
+                "Q": [[1.0, 0.0], [0.0, 1.0]],
+                "R": [[1.0]],
+            },
+            "multi_step": [{"M": 5, "sigma": "search"}],
+            "gamma_grid": 80,
+        }
+    )
+    rep = res.report
+    e = rep["multi_step"][0]
+    one = rep["one_step"]["gamma_bound"]
+    assert one == pytest.approx(0.80828, abs=1e-4)
+    uniform = LMIBank(oscillator(), lqr.pick_solver("auto")).sound([1.0] * 5).gamma_bound
+    assert uniform > one + 0.02  # the searched sigma alone would lose to Theorem 3.1
+    assert e["sigma"] == [5.0, 0.0, 0.0, 0.0, 0.0] and e["sigma_source"] == "theorem_3_1"
+    assert e["sound_gamma_bound"] == one and e["sound_check"]["passed"] is True
+    assert e["sound_check"]["points"] == rep["one_step"]["check"]["points"]
 
 
 def test_telescoped_identity_behind_the_sound_theorem():
@@ -466,6 +540,8 @@ def test_bad_input_exit_2_one_line(case, tmp_path, capsys):
 
 
 def test_solver_failure_is_status_unknown(monkeypatch, tmp_path, capsys):
+    """Every solver fails: status unknown, each unsolved LMI named with every solver's
+    reason, the LMI-free quantities still reported, no crash."""
     import cvxpy as cp
 
     from lyapverify.cli import main
@@ -482,14 +558,176 @@ def test_solver_failure_is_status_unknown(monkeypatch, tmp_path, capsys):
     out = tmp_path / "out.json"
     assert main(["run", str(p), "--json", str(out), "--no-progress"]) == 3
     rep = json.loads(out.read_text())
+    order = rep["solver_order"]
+    assert order[:2] == ["CLARABEL", "SCS"]
     assert rep["status"] == "unknown"
     assert "planted failure: numerical trouble" in rep["message"]
     assert rep["gamma_star"] == pytest.approx(1 / 3, abs=1e-9)  # no solver needed
-    assert rep["one_step"]["gamma_bound"] is None
+    one = rep["one_step"]
+    assert one["gamma_bound"] is None and one["solvers"] == {"one_step": None}
+    assert [f.split(":")[0] for f in one["solver_failures"]["one_step"]] == order
+    assert "sound multi-step LMI (M=1)" in one["error"]
     for e in rep["multi_step"]:
         assert e["sound_gamma_bound"] is None and "planted failure" in e["error"]
+        assert "sound multi-step LMI (M=2)" in e["error"]
+        assert "Theorem 4.3 LMIs (published, M=2)" in e["error"]
+        assert set(e["solvers"]) == {
+            "published",
+            "published_elementwise",
+            "sound",
+            "corrected_per_step",
+        }
+        assert all(v is None for v in e["solvers"].values())
+        assert e["published_sound"] is None  # not computed, so neither sound nor unsound
         assert e["value_function_gamma_bound"] == pytest.approx(1 / 3, abs=1e-9)  # no LMI
-    assert "Traceback" not in capsys.readouterr().err
+    searched = rep["multi_step"][1]
+    assert searched["search_solver_failures"]["sound"]["unsolved"] > 0
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    assert "NOT COMPUTED" in captured.out  # the table does not show '-' (certifies nothing)
+
+
+def _fail_on(monkeypatch, solver: str, mutate=None):
+    """``solver`` raises SolverError on every problem; ``mutate(problem)`` (optional) edits
+    the answer of the other solvers."""
+    import cvxpy as cp
+
+    orig = cp.Problem.solve
+
+    def solve(self, *a, **k):
+        if k.get("solver") == solver:
+            raise cp.error.SolverError(f"planted: {solver} fails")
+        out = orig(self, *a, **k)
+        if mutate is not None:
+            mutate(self)
+        return out
+
+    monkeypatch.setattr(cp.Problem, "solve", solve)
+
+
+def test_solver_fallback_when_clarabel_fails(monkeypatch):
+    """CLARABEL fails on every LMI: SCS solves them, each report entry names it and the
+    failure, the bounds match CLARABEL's and pass the closed-loop check, status certified."""
+    _fail_on(monkeypatch, "CLARABEL")
+    res = run_spec_dict(
+        {
+            "task": "lqr",
+            "system": {"A": [[2.0]], "B": [[1.0]], "Q": [[1.0]], "R": [[1.0]]},
+            "multi_step": [{"M": 2, "sigma": [1.54, 0.46]}, {"M": 2, "sigma": "search"}],
+            "search": {"grid": 5, "refine": 4},
+            "gamma_grid": 80,
+        }
+    )
+    rep = res.report
+    assert rep["status"] == "certified", rep.get("message")
+    assert rep["solver"] == "CLARABEL" and rep["solver_order"][:2] == ["CLARABEL", "SCS"]
+    one = rep["one_step"]
+    assert one["solvers"] == {"one_step": "SCS"}
+    assert one["solver_failures"]["one_step"] == ["CLARABEL: planted: CLARABEL fails"]
+    assert one["gamma_bound"] == pytest.approx(PHI, abs=1e-4) and one["check"]["passed"]
+    given, searched = rep["multi_step"]
+    for e in (given, searched):
+        assert "error" not in e
+        assert set(e["solvers"].values()) == {"SCS"}
+        assert set(e["solver_failures"]) == set(e["solvers"])
+        assert all(f[0].startswith("CLARABEL: planted") for f in e["solver_failures"].values())
+        assert e["sound_check"]["passed"] is True
+        assert 1 / 3 <= e["sound_gamma_bound"] < PHI - 0.04
+    assert given["sound_gamma_bound"] == pytest.approx(0.75946, abs=1e-4)
+    assert given["published_gamma_bound"] == pytest.approx(0.6229, abs=1e-4)
+    assert searched["search_solver_failures"]["sound"]["fallback"] > 0
+    assert "SCS after a solver failure" in res.table
+
+
+def test_fallback_answer_is_trusted_only_through_the_checks(monkeypatch):
+    """The fallback solver claims ten times the optimal alpha: the re-derived alpha
+    (LMIBank.verified_alpha) and the bound stay those of the true optimum."""
+
+    def inflate(prob):
+        for v in prob.variables():
+            if v.shape == () and v.value is not None:
+                v.value = 10.0 * float(v.value)
+
+    _fail_on(monkeypatch, "CLARABEL", inflate)
+    sys = scalar()
+    cache = ClosedLoopGrid(sys, gamma_grid(80))
+    bank = LMIBank(sys, "CLARABEL", order=["CLARABEL", "SCS"])
+    res = bank.sound([1.54, 0.46])
+    assert res.solver == "SCS" and res.failures == ["CLARABEL: planted: CLARABEL fails"]
+    assert res.extra["alpha_solver"] > 4.0  # the solver's word
+    assert res.alpha == pytest.approx(0.41264, abs=1e-3)  # what is used
+    assert res.gamma_bound == pytest.approx(0.75946, abs=1e-4)
+    assert check_certificate(cache, [1.54, 0.46], res.S0, res.gamma_bound, 1e-9).passed
+
+
+def test_real_clarabel_failure_on_printed_lmis_falls_back():
+    """A random 3-state system (seed 295) on which CLARABEL fails on the printed
+    Theorem 4.3 LMIs for sigma = (0.1, 0.1, 2.8): SCS solves them, and the sound and
+    corrected per-step bounds are unaffected."""
+    system, sigma = random_system(295), [0.1, 0.1, 2.8]
+    bank = LMIBank(LQRSystemData.from_arrays(**system), "CLARABEL")
+    try:
+        bank.published(sigma, fallback=False)
+    except lqr.LQRSolverError:
+        pass
+    else:
+        pytest.skip("this CLARABEL solves the printed LMIs here: no real failure to fall back from")
+    res = run_spec_dict(
+        {
+            "task": "lqr",
+            "system": system,
+            "multi_step": [{"M": 3, "sigma": sigma}],
+            "gamma_grid": 80,
+        }
+    )
+    rep = res.report
+    assert rep["status"] == "certified", rep.get("message")
+    e = rep["multi_step"][0]
+    assert e["solvers"]["published"] == "SCS"
+    assert e["solver_failures"]["published"][0].startswith("CLARABEL: ")
+    assert e["published_gamma_bound"] is not None and e["published_sound"] is not None
+    assert e["solvers"]["sound"] == "CLARABEL"
+    assert e["sound_gamma_bound"] is not None and e["sound_check"]["passed"] is True
+    assert e["sound_gamma_bound"] >= rep["gamma_star"]
+
+
+def test_printed_lmi_failure_keeps_the_sound_bound(monkeypatch):
+    """No solver solves the printed Theorem 4.3 LMIs: those fields are null and named in
+    the error (status unknown), the sound and corrected per-step bounds stay filled."""
+    import cvxpy as cp
+
+    build = LMIBank._build_published
+
+    def broken(self, M, elementwise):
+        prob, v = build(self, M, elementwise)
+
+        def boom(*a, **k):
+            raise cp.error.SolverError("planted: printed LMIs")
+
+        prob.solve = boom
+        return prob, v
+
+    monkeypatch.setattr(LMIBank, "_build_published", broken)
+    res = run_spec_dict(
+        {
+            "task": "lqr",
+            "system": {"A": [[2.0]], "B": [[1.0]], "Q": [[1.0]], "R": [[1.0]]},
+            "multi_step": [{"M": 2, "sigma": [1.54, 0.46]}, {"M": 2, "sigma": [2.0, 0.0]}],
+            "gamma_grid": 80,
+        }
+    )
+    rep = res.report
+    assert rep["status"] == "unknown" and "published: no solver solved" in rep["message"]
+    for e in rep["multi_step"]:
+        assert e["published_gamma_bound"] is None and e["published_sound"] is None
+        assert e["published_elementwise_gamma_bound"] is None
+        assert e["solvers"]["published"] is None and e["solvers"]["sound"] == "CLARABEL"
+        assert "published_elementwise: no solver solved" in e["error"]
+        assert "sound" not in e["error"].replace("published_sound", "")
+        assert e["sound_check"]["passed"] is True
+    assert rep["multi_step"][0]["sound_gamma_bound"] == pytest.approx(0.75946, abs=1e-4)
+    assert rep["multi_step"][1]["corrected_per_step_gamma_bound"] == pytest.approx(PHI, abs=1e-5)
+    assert rep["one_step"]["gamma_bound"] == pytest.approx(PHI, abs=1e-5)
 
 
 def test_timeout_is_status_unknown(tmp_path):

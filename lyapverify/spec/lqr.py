@@ -12,7 +12,11 @@ Everything that Assumption 3.1 and Definition 4.1 need is checked here, before a
 starts, and a violation is one line naming the field: ``A`` square; ``B``, ``Q``, ``R`` of
 matching shapes; ``Q`` symmetric PSD; ``R`` symmetric PD; ``(A, B)`` stabilizable and
 ``(A, Q)`` detectable (PBH tests, assump:linear_system); each ``sigma`` has ``M``
-non-negative weights with ``sum(sigma) >= M`` (eq: weights_condition).
+non-negative weights with ``sum(sigma) >= M`` (eq: weights_condition); a named ``solver``
+is an installed cvxpy solver that accepts SDPs.
+
+``solver`` is the SDP solver tried first (``auto``: CLARABEL); when it fails on an LMI,
+every other installed SDP solver is tried in turn (``lyapverify.lqr.SDP_SOLVER_ORDER``).
 """
 
 from __future__ import annotations
@@ -187,9 +191,24 @@ class LQRSpec(StrictModel):
     task: Literal["lqr"]
     system: LQRSystem
     multi_step: list[MultiStepEntry] = Field(default_factory=list)
-    solver: Literal["auto", "CLARABEL", "SCS"] = "auto"
+    solver: str = "auto"  # the SDP solver tried first; the other installed ones follow
     search: LQRSearch = Field(default_factory=LQRSearch)
     gamma_grid: StrictInt = Field(default=400, ge=10, le=100_000)  # scan points on [0, 1]
     gamma_tol: PositiveFloat = Field(default=1e-10, le=1e-3)  # bisection width on gamma
     check_tol: PositiveFloat = Field(default=1e-9, le=1e-2)  # margin of the closed-loop check
     timeout: PositiveFloat | None = None  # seconds; --timeout overrides
+
+    @model_validator(mode="after")
+    def _check_solver(self) -> LQRSpec:
+        if self.solver == "auto":
+            return self
+        from lyapverify.lqr import sdp_solvers
+
+        avail = sdp_solvers()
+        if self.solver not in avail:
+            raise field_error(
+                "solver",
+                f"{self.solver!r} is not an installed SDP solver for cvxpy; expected 'auto' or "
+                f"one of: {', '.join(avail) or 'none'}",
+            )
+        return self
