@@ -52,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="continue an interrupted run from its checkpoint"
     )
     run.add_argument(
+        "--force",
+        action="store_true",
+        help="let a synthesize run replace the files of an existing output.dir and verify spec",
+    )
+    run.add_argument(
         "--no-progress",
         action="store_true",
         help="no progress bars (they are off anyway when stderr is not a terminal)",
@@ -99,6 +104,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         json_out=args.json,
         out_dir=args.out,
         resume=args.resume,
+        force=args.force,
         progress=not args.no_progress and sys.stderr.isatty(),
     )
     report, result = run_spec(args.spec, ctx)

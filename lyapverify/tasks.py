@@ -59,6 +59,7 @@ class RunContext:
     out_dir: Path | None = None  # where figures and exports go
     resume: bool = False
     progress: bool = True  # tqdm bars on stderr
+    force: bool = False  # a synthesize run may replace the files of an existing output.dir
 
     def artifact_dir(self) -> Path:
         """Folder for figures/exports: --out, else beside the JSON, else ./lyapverify_out/<spec>."""

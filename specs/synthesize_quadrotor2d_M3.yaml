@@ -1,39 +1,25 @@
-# Joint synthesis (paper §6) of the 2D quadrotor's controller (2 layers, hidden width 8,
-# LeakyReLU, thrusts in [0, 2.5 u_eq]) and a quadratic Lyapunov function with the M = 3
-# condition, by certified training on CROWN bounds of the unrolled condition.
-# `lyapverify run specs/synthesize_quadrotor2d_M3.yaml` trains, verifies and writes
-# models/quadrotor2d_M3/ and specs/quadrotor2d_M3.yaml.
-# Status (docs/synthesis.md): with these time limits no quadrotor pair was certified on the
-# 2-core CPU; the per-round verifier checks time out in 6-D. train.local keeps the
-# linearisation at x* contracting (the first runs failed at the origin box).
+# 2D quadrotor on the paper's plant (Appendix F: dt 0.05, explicit Euler), M = 3: joint synthesis of the
+# controller (one hidden layer of 8, LeakyReLU) and a quadratic V by PGD training with an
+# explicit volume target (train.method volume_pgd; docs/synthesis.md, "2D quadrotor").
+# `lyapverify run specs/synthesize_quadrotor2d_M3.yaml` computes the LQR start, runs the
+# stages below in order (the last one with this spec's M), proves the kept pair at the first
+# level of volume_pgd.rho that the verifier proves, and writes it with its verify spec into
+# output.dir, a fresh folder.
 task: synthesize
 system: {name: quadrotor2d}
-condition: {M: 3, sigma: [1.0, 1.0, 1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
+condition: {M: 3, sigma: [0.3, 1.5, 1.2], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
 alpha_train: 0.01
-controller: {hidden: [8], activation: leaky_relu}
-lyapunov: {type: quadratic, eps: 0.01}
-init: {method: lqr, search_iters: 300, level: 0.95, level_samples: 100000}
-train:
-  method: certified
-  steps: 600
-  retrain_steps: 200
-  lr: 0.002
-  lr_decay: 0.7
-  lr_decay_every: 300
-  batch: 2048
-  size: {target: 0.04, weight: 1.0, samples: 16384}
-  local: {weight: 1000.0, mode: linear, points: 16, radius: [1.0, 4.0]}
-  time_limit: 1200
-certified:
-  batch_boxes: 2048
-  init_box_size: [0.375, 0.375, 0.785, 2.0, 2.0, 1.5]
-  hard_share: 0.75
-  split: {max_boxes: 300000}
-rho: {mode: fixed, value: 1.0, growth: 1.05, bisect: 3, max_probes: 8, target_step: 0.002}
-loop: {rounds: 4}
-certify: {backend: auto, time_limit: 240}
-verifier: {method: crown, timeout: 900}
+controller: {hidden: [8], activation: leaky_relu, guard: {state: theta_dot, margin: 0.03}}
+lyapunov: {type: quadratic}
+init: {method: lqr, search_iters: 300, level_samples: 100000}
+train: {method: volume_pgd}
+volume_pgd:
+  start: {M: 1, level: verified, timeout: 1500, clip: [theta_dot]}
+  stages:
+    - {M: 1, steps: 8000, level: sampled, face_weight: 0.0, pgd_levels: top}
+    - {M: 3, steps: 6000, lyapunov_scale: 0.7437}
+  rho: [0.955, 0.94]
+verifier: {method: crown, timeout: 7200}
 roa: {samples: 1000000, trials: 10, plot: false}
-output: {dir: ../models/quadrotor2d_M3, verify_spec: quadrotor2d_M3.yaml}
+output: {dir: ../lyapverify_out/quadrotor2d_M3, verify_spec: ../lyapverify_out/quadrotor2d_M3/verify.yaml}
 seed: 0
-dtype: float32

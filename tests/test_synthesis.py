@@ -4,6 +4,7 @@ checkpoint/resume, and bad spec inputs."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -285,30 +286,31 @@ def test_certify_partition_proves_lqr_level():
 # --------------------------------------------------------------------------------------
 # tiny end-to-end runs, resume
 # --------------------------------------------------------------------------------------
-def test_tiny_run_trains_verifies_and_writes_models(tmp_path):
-    """End to end; models that already certify more are kept, ours go beside them."""
+MODEL_FILES = ("controller.pt", "lyapunov.pt", "controller.onnx", "lyapunov.onnx", "meta.json")
+
+
+def test_tiny_run_trains_verifies_and_writes_models(tmp_path, capsys):
+    """End to end into a fresh folder; a second run into it is refused before any work
+    (exit 2, one line naming output.dir, the files untouched) unless --force is given."""
+    from lyapverify.cli import main
     from lyapverify.synthesis import run
 
     d = _linear_spec(tmp_path)
     spec_file = tmp_path / "synth.yaml"
     spec_file.write_text(yaml.safe_dump(d))
-    (tmp_path / "models").mkdir()
-    (tmp_path / "models" / "meta.json").write_text('{"roa": {"volume": 3.99}}')
     loaded = load_spec(spec_file)
     ctx = RunContext(spec_path=spec_file, out_dir=tmp_path / "art", progress=False)
     res = run(loaded.model, ctx)
     rep = res.report
     assert rep["status"] == "certified", rep.get("verification")
     assert rep["rho"] > 0 and 0 < rep["roa"]["volume"] <= 4.0
-    assert rep["models"]["kept_existing"]["volume"] == 3.99
-    out = tmp_path / "models_trained"
-    assert rep["models"]["dir"] == str(out)
-    for f in ("controller.pt", "lyapunov.pt", "controller.onnx", "lyapunov.onnx", "meta.json"):
+    out = tmp_path / "models"
+    assert rep["models"]["dir"] == str(out) and rep["models"]["installed"]
+    for f in MODEL_FILES:
         assert (out / f).is_file()
-    assert not (tmp_path / "models" / "controller.onnx").exists()  # the old folder untouched
     assert rep["models"]["onnx_check"]["controller"]["passed"]
     # the verify spec written beside the models loads, and its rho is the certified one
-    v = load_spec(tmp_path / "verify_trained.yaml")
+    v = load_spec(tmp_path / "verify.yaml")
     assert v.task == "verify" and v.model.rho_value == pytest.approx(rep["rho"])
     assert v.model.condition.M == 2 and list(v.model.condition.sigma) == [0.4, 1.6]
     assert len(rep["training"]["rounds"]) >= 1
@@ -322,6 +324,39 @@ def test_tiny_run_trains_verifies_and_writes_models(tmp_path):
     from lyapverify.unroll import condition_holds
 
     assert bool(condition_holds(prob.condition_module(rep["rho"])(x)).all())
+    # a second run into the same folder: exit 2 before any work, nothing replaced
+    before = {f: (out / f).read_bytes() for f in MODEL_FILES}
+    spec_before = (tmp_path / "verify.yaml").read_bytes()
+    capsys.readouterr()
+    assert main(["run", str(spec_file), "--out", str(tmp_path / "art2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "output.dir" in err[0] and "--force" in err[0]
+    assert not (tmp_path / "art2" / "models").exists()  # no training started
+    assert before == {f: (out / f).read_bytes() for f in MODEL_FILES}
+    assert spec_before == (tmp_path / "verify.yaml").read_bytes()
+    # with --force the run replaces them
+    forced = RunContext(spec_path=spec_file, out_dir=tmp_path / "art3", progress=False, force=True)
+    rep3 = run(loaded.model, forced).report
+    assert rep3["status"] == "certified" and rep3["models"]["installed"]
+    assert json.loads((out / "meta.json").read_text())["seed"] == 0
+
+
+def test_existing_verify_spec_or_file_at_output_dir_is_refused(tmp_path):
+    """An existing output.verify_spec (with a fresh output.dir), or a file where output.dir
+    should be, is one UserError naming the field, before any work."""
+    from lyapverify.errors import UserError
+    from lyapverify.synthesis import run
+
+    (tmp_path / "verify.yaml").write_text("task: verify\n")
+    spec = _spec(_linear_spec(tmp_path), tmp_path)
+    ctx = RunContext(spec_path=tmp_path / "s.yaml", out_dir=tmp_path / "art", progress=False)
+    with pytest.raises(UserError, match="output.verify_spec"):
+        run(spec, ctx)
+    (tmp_path / "models").write_text("not a folder")
+    with pytest.raises(UserError, match="output.dir: .* is not a folder"):
+        run(spec, ctx)
+    assert (tmp_path / "verify.yaml").read_text() == "task: verify\n"
+    assert not (tmp_path / "art" / "models").exists()
 
 
 def test_resume_from_checkpoint_reproduces(tmp_path):

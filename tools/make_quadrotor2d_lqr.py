@@ -3,9 +3,10 @@
 
 The 6-D baseline the exact-V bounds (``lyapverify/bounds/quadratic.py``) make provable on
 this CPU: the saturated linear feedback ``u = clamp(u* - K x, 0, 2.5 u*)`` and the quadratic
-certificate ``V = x^T P x`` of the LQR initialisation of ``specs/synthesize_quadrotor2d_M1.yaml``
-(seed 0: discrete LQR on the linearisation and its gain search, deterministic), with
-``sigma`` = (1), (0.4, 1.6), (0.3, 1.5, 1.2), ``alpha`` 0.001 and origin box 0.01.
+certificate ``V = x^T P x`` that ``specs/synthesize_quadrotor2d_M1.yaml`` starts from
+(:func:`lyapverify.synthesis.staged.start_gain`, seed 0: discrete LQR on the linearisation and
+its gain search, deterministic), with ``sigma`` = (1), (0.4, 1.6), (0.3, 1.5, 1.2), ``alpha``
+0.001 and origin box 0.01.
 
 For each M: a spec with ``rho: auto`` is run (PGD bisection, then branch-and-bound probes);
 the proven level, rounded down to 4 significant digits, is written into the spec, which is
@@ -13,9 +14,10 @@ then run once more at that fixed level. Both runs' status, rho, BaB domains, tim
 volume are printed.
 
 With ``--plant yang`` the plant is Yang et al.'s benchmark quadrotor (``dt: 0.01,
-position_integration: midpoint``, docs/verify.md), the LQR initialisation is recomputed for it,
-and the specs are ``specs/quadrotor2d_yang_lqr_M{1,2,3}.yaml``: the ``--lqr-spec`` of
-``tools/train_quadrotor2d.py`` for that plant.
+position_integration: midpoint``, docs/verify.md), the start of
+``specs/synthesize_quadrotor2d_yang_M1.yaml``, and the specs are
+``specs/quadrotor2d_yang_lqr_M{1,2,3}.yaml``. The synthesize specs compute this pair and its
+level themselves (``volume_pgd.start``); these specs record it as a verified row of its own.
 
 usage: python tools/make_quadrotor2d_lqr.py [--M 1,2,3] [--timeout 900] [--json OUT]
                                             [--plant default|yang]
@@ -38,6 +40,11 @@ SIGMA = {1: [1.0], 2: [0.4, 1.6], 3: [0.3, 1.5, 1.2]}
 PLANTS = {
     "default": ({}, "quadrotor2d_lqr"),
     "yang": ({"dt": 0.01, "position_integration": "midpoint"}, "quadrotor2d_yang_lqr"),
+}
+# plant name -> the synthesize spec whose start pair (volume_pgd.start) this tool proves
+STARTS = {
+    "default": "synthesize_quadrotor2d_M1.yaml",
+    "yang": "synthesize_quadrotor2d_yang_M1.yaml",
 }
 
 
@@ -62,7 +69,7 @@ def _matrix(a) -> str:
 def spec_text(K, P, M: int, rho: str, timeout: float, params: dict | None = None) -> str:
     return (
         f"# 2D quadrotor, LQR reference pair (M = {M}): saturated linear feedback and V = x^T P x\n"
-        "# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).\n"
+        "# of the start of the volume_pgd synthesize specs (seed 0).\n"
         f"# Written by `python tools/make_quadrotor2d_lqr.py{plant_flag(params)}`; "
         "proven with the exact-V bounds\n"
         "# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).\n"
@@ -107,18 +114,16 @@ def main(argv: list[str] | None = None) -> int:
 
     from lyapverify import verify
     from lyapverify.spec import load_spec
-    from lyapverify.synthesis.runner import build
+    from lyapverify.synthesis.staged import start_gain
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     params, prefix = PLANTS[args.plant]
-    syn_spec = load_spec(REPO / "specs" / "synthesize_quadrotor2d_M1.yaml").model
-    if params:  # the same initialisation (gain search) on this plant
-        syn_spec = syn_spec.model_copy(
-            update={"system": syn_spec.system.model_copy(update={"params": params})}
-        )
-    syn = build(syn_spec, 0)
-    K, P = syn.init_info["K"], syn.init_info["P"]
+    syn_spec = load_spec(REPO / "specs" / STARTS[args.plant]).model
+    system = syn_spec.system.build()
+    lo, up = system.domain_lower.float(), system.domain_upper.float()
+    K, P, _ = start_gain(syn_spec, system, lo, up, 0)
+    K, P = K.tolist(), P.tolist()
     print(f"LQR initialisation (gain search) in {time.perf_counter() - t0:.1f} s", flush=True)
     out = {}
     for M in (int(m) for m in args.M.split(",")):

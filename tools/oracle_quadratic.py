@@ -18,7 +18,7 @@ spec's included. So no verifier can prove the spec's pair at a level above the s
 V(x) of an oracle-bad x, whatever the controller. The tool reports, per spec:
 
 - the exact *face levels* of the rows that no control reaches (``x+_j = x_j + k x_v``, the
-  quadrotor's x, z, theta; ``face_level`` of ``tools/train_quadrotor2d.py``);
+  quadrotor's x, z, theta; ``face_level`` of ``lyapverify/synthesis/volume_pgd.py``);
 - the smallest V of an oracle-bad state among ``--samples`` states (uniform in X, 30 % of them
   in a band of 2 % of a face's width), an upper bound of the oracle level up to sampling;
 - the smallest V of an oracle-bad state that a sign-gradient search finds (``--attack``,
@@ -42,14 +42,12 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tools"))
-
-from train_quadrotor2d import face_level, uncontrolled_rows  # noqa: E402
 
 from lyapverify.attack import onto_faces  # noqa: E402
 from lyapverify.errors import UserError  # noqa: E402
 from lyapverify.problem import problem_from_spec  # noqa: E402
 from lyapverify.spec import load_spec  # noqa: E402
+from lyapverify.synthesis.volume_pgd import face_level, uncontrolled_rows  # noqa: E402
 
 
 def affine_in_u(system, x: torch.Tensor, tol: float = 1e-9) -> tuple[torch.Tensor, torch.Tensor]:

@@ -13,6 +13,7 @@ certificate (paper §6), verify them, and write the models.
     init: {method: lqr, Q: [1, 1], R: [1]}   # or method: random
     train:
       method: certified                      # certified (CROWN bounds + PGD) | pgd (PGD only)
+                                             # | volume_pgd (the volume_pgd: section below)
       steps: 2000                            # first round; later rounds: retrain_steps
       lr: 0.005
       size: {target: 0.95}                   # explicit target fraction of X inside {V <= rho}
@@ -23,8 +24,20 @@ certificate (paper §6), verify them, and write the models.
     certify: {max_boxes: 400000, time_limit: 600}
     verifier: {method: crown, timeout: 600}  # the formal verifier's settings (task verify)
     roa: {samples: 1000000, trials: 10}
-    output: {dir: ../models/pendulum_M3, verify_spec: ../specs/pendulum_M3.yaml}
+    output: {dir: ../lyapverify_out/pendulum_M3}   # a fresh folder (lyapverify run --force)
     seed: 0
+
+``train.method: volume_pgd`` (one hidden layer, quadratic V, lqr init) trains in stages:
+
+.. code-block:: yaml
+
+    volume_pgd:
+      start: {M: 1, level: verified, clip: [theta_dot]}   # the LQR pair, V = x^T P x / level
+      stages:                                # in order; the last one with condition.M
+        - {M: 3, steps: 6000}
+        - {M: 1, steps: 2000, lr: 0.0005, guard: {state: theta_dot, margin: 0.01},
+           witness: {levels: [1.08, 1.07], by: verifier, timeout: 2400}}
+      rho: [1.0, 0.98]                       # proven in turn; the first proven is written
 
 Every section forbids unknown keys; a bad value is one line naming the field.
 ``condition`` and ``verifier``/``roa`` are the ``verify`` task's own sections.
@@ -207,8 +220,185 @@ class LocalSpec(StrictModel):
         return self
 
 
+# --------------------------------------------------------------------------------------
+# train.method volume_pgd (lyapverify/synthesis/volume_pgd.py)
+# --------------------------------------------------------------------------------------
+# eq:verifier_condition's weights of §6's grid search, for stages whose M is not the spec's
+SECTION6_SIGMA = {1: (1.0,), 2: (0.4, 1.6), 3: (0.3, 1.5, 1.2)}
+
+
+class VolumeStartSpec(StrictModel):
+    """The start pair of the first stage: the LQR gain of ``init`` (its gain search run for
+    the ``M``-step condition with §6's sigma) held exactly over X by biased LeakyReLU pairs,
+    and its closed-loop quadratic ``x^T P x / level``. ``level: verified`` proves the
+    saturated linear pair with the project's verifier (``rho: auto``, ``timeout`` seconds,
+    the spec's alpha and origin box, sigma of ``M``) and takes that level rounded down to 4
+    significant digits; a number is the level itself. ``clip``: states whose next value two
+    free units of the controller start clipping ``clip_margin`` inside X (rate limits)."""
+
+    M: int = 1
+    level: str | float = "verified"  # "verified" or a positive number
+    timeout: PositiveFloat = 900.0
+    bias: PositiveFloat = 1.0  # pair bias, x max_X |K x|: no kink of the pairs inside X at >= 1
+    clip: list[str] = Field(default_factory=list)
+    clip_margin: NonNegativeFloat = 0.1
+
+    @field_validator("M")
+    @classmethod
+    def _m(cls, v: int) -> int:
+        if v not in SECTION6_SIGMA:
+            raise ValueError(f"expected one of {sorted(SECTION6_SIGMA)}, got {v}")
+        return v
+
+    @field_validator("level", mode="before")
+    @classmethod
+    def _level(cls, v: Any) -> str | float:
+        if v == "verified":
+            return v
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or v <= 0:
+            raise ValueError(f"expected 'verified' or a positive number, got {v!r}")
+        return float(v)
+
+
+class VolumePGDSearch(StrictModel):
+    """Sign-gradient PGD inside training: ``starts`` x ``steps`` every ``every`` steps."""
+
+    every: int = 10
+    starts: int = 4096
+    steps: int = 20
+
+    @field_validator("every", "starts", "steps")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+
+class VolumeSelectSpec(StrictModel):
+    """Every ``every`` steps: ``samples`` uniform states and a ``pgd_starts`` x ``pgd_steps``
+    PGD give the sampled clean level; the pair with the largest sampled volume below it is
+    kept (from step ``select_from`` of the stage on)."""
+
+    every: int = 100
+    samples: int = 400_000
+    pgd_starts: int = 16384
+    pgd_steps: int = 60
+
+    @field_validator("every", "samples", "pgd_starts", "pgd_steps")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+
+class VolumeAttackSpec(StrictModel):
+    """The verifier's own attack (``lyapverify.attack.find_counterexamples``) that lowers the
+    selection's level (``level: exact``): ``starts`` x ``steps``, a ``face_starts`` share on
+    X's faces, ``rounds`` times."""
+
+    starts: int = 4096
+    steps: int = 50
+    face_starts: float = Field(0.125, ge=0, le=1)
+    rounds: int = 2
+
+    @field_validator("starts", "steps", "rounds")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+
+class PocketBound(StrictModel):
+    """One state of a pocket box: ``state`` (name or index) confined to ``range``."""
+
+    state: int | str
+    range: tuple[FiniteFloat, FiniteFloat]
+
+
+class WitnessSpec(StrictModel):
+    """Before a stage trains: the stage's start pair (with the stage's guard) is checked at
+    each of ``levels`` by ``by`` (``verifier``: ``lyapverify.verifier.verify`` within
+    ``timeout`` seconds per level; ``attack``: ``find_counterexamples``, ``attack_starts`` x
+    ``attack_steps``). Each counterexample found and its images under the plant's symmetries
+    get a box of ``width`` x X's half widths; a ``share`` of every training PGD's starts lies
+    in these boxes, and the selection attack searches them."""
+
+    levels: list[PositiveFloat] = Field(min_length=1)
+    by: Literal["verifier", "attack"] = "verifier"
+    timeout: PositiveFloat = 1800.0
+    attack_starts: int = 16384
+    attack_steps: int = 100
+    width: float = Field(0.05, gt=0, le=1)
+    share: float = Field(0.25, ge=0, le=1)
+
+    @field_validator("attack_starts", "attack_steps")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+
+class VolumePGDStage(StrictModel):
+    """One training stage (lyapverify/synthesis/volume_pgd.py has every term). A stage
+    starts from the previous stage's kept pair (the first from ``volume_pgd.start``), V
+    scaled by ``lyapunov_scale``, and trains with the ``M``-step loss."""
+
+    M: int
+    sigma: list[PositiveFloat] | None = None  # default: condition.sigma at its M, else §6's
+    steps: int
+    lr: PositiveFloat = 3e-3
+    lr_decay: float = Field(0.7, gt=0, le=1)
+    lr_decay_every: int = 1000
+    target: float = Field(0.12, gt=0, le=1)  # volume target, fraction of X inside {V <= 1}
+    volume_weight: NonNegativeFloat = 0.01  # initial lambda
+    lambda_growth: float = Field(1.3, ge=1)  # x lambda per selection while clean
+    stability_weight: NonNegativeFloat = 10.0
+    local_weight: NonNegativeFloat = 100.0
+    local_rate: NonNegativeFloat = 0.02  # contraction of the linearisation at x*
+    face_weight: NonNegativeFloat = 10.0
+    delta: NonNegativeFloat = 0.2  # training level 1 + delta
+    face_delta: NonNegativeFloat = 0.05  # face levels held at 1 + face_delta
+    exit_margin: NonNegativeFloat = 0.01  # half widths of X
+    level: Literal["exact", "sampled"] = "exact"
+    pgd_levels: Literal["spread", "top"] = "spread"
+    pgd_low: PositiveFloat = 0.3  # spread: levels uniform in [pgd_low, 1 + delta]
+    batch: int = 4096  # uniform states per step (and as many from the buffer D)
+    buffer: int = 60_000
+    volume_samples: int = 16384
+    pgd: VolumePGDSearch = Field(default_factory=VolumePGDSearch)
+    select: VolumeSelectSpec = Field(default_factory=VolumeSelectSpec)
+    select_from: int = Field(0, ge=0)
+    attack: VolumeAttackSpec = Field(default_factory=VolumeAttackSpec)
+    pocket: list[PocketBound] = Field(default_factory=list)  # one box for the attack
+    guard: GuardSpec | None = None  # rate guard while training
+    lyapunov_scale: PositiveFloat = 1.0  # V -> c V at the start: its level 1/c becomes 1
+    freeze_lyapunov: bool = False
+    witness: WitnessSpec | None = None
+
+    @field_validator("M", "steps", "lr_decay_every", "batch", "buffer", "volume_samples")
+    @classmethod
+    def _pos(cls, v: int) -> int:
+        return _positive_int(v)
+
+
+class VolumePGDSpec(StrictModel):
+    """``train.method: volume_pgd``: ``stages`` run in order from ``start``; the last one
+    trains with the spec's own condition (M and sigma). The kept pair is then proven at the
+    first level of ``rho`` that the verifier proves (tried in order)."""
+
+    start: VolumeStartSpec = Field(default_factory=VolumeStartSpec)
+    stages: list[VolumePGDStage] = Field(min_length=1)
+    rho: list[PositiveFloat] = Field(default_factory=lambda: [1.0], min_length=1)
+
+    @field_validator("rho", mode="before")
+    @classmethod
+    def _rho(cls, v: Any) -> Any:
+        return [v] if isinstance(v, (int, float)) and not isinstance(v, bool) else v
+
+    @property
+    def levels(self) -> list[float]:
+        return [float(r) for r in self.rho]
+
+
 class TrainSpec(StrictModel):
-    method: Literal["certified", "pgd"] = "certified"
+    method: Literal["certified", "pgd", "volume_pgd"] = "certified"
     steps: int = 2000  # first round
     retrain_steps: int = 500  # each later round
     lr: PositiveFloat = 5e-3
@@ -332,9 +522,11 @@ class CertifySpec(StrictModel):
 
 
 class OutputSpec(StrictModel):
+    """Where a certified pair goes. A run refuses (before any work) an existing non-empty
+    ``dir`` or an existing ``verify_spec`` unless ``lyapverify run --force`` is given."""
+
     dir: OutPath  # controller.{pt,onnx}, lyapunov.{pt,onnx}, meta.json
     verify_spec: OutPath | None = None  # write the task-verify spec of the models here
-    overwrite: bool = False  # False: refuse to replace models that certify a larger ROA
 
 
 class SynthesizeSpec(StrictModel):
@@ -351,6 +543,7 @@ class SynthesizeSpec(StrictModel):
     rho: RhoSpec = Field(default_factory=RhoSpec)
     loop: LoopSpec = Field(default_factory=LoopSpec)
     certify: CertifySpec = Field(default_factory=CertifySpec)
+    volume_pgd: VolumePGDSpec | None = None  # train.method volume_pgd only
     verifier: VerifierSpec = Field(default_factory=lambda: VerifierSpec())
     roa: RoaSpec = Field(default_factory=RoaSpec)
     output: OutputSpec
@@ -384,6 +577,7 @@ class SynthesizeSpec(StrictModel):
             )
         self._check_arch(system)
         self._check_init(n, m)
+        self._check_volume_pgd(system)
         if (
             isinstance(self.certified.init_box_size, list)
             and len(self.certified.init_box_size) != n
@@ -469,6 +663,106 @@ class SynthesizeSpec(StrictModel):
                     f"expected a [{m}, {n}] matrix (controls x states), got {K.shape[0]}x{K.shape[1]}",
                 )
 
+    def _check_volume_pgd(self, system: Any) -> None:
+        vp = self.volume_pgd
+        if self.train.method != "volume_pgd":
+            if vp is not None:
+                raise field_error("volume_pgd", "only for train.method volume_pgd")
+            return
+        if vp is None:
+            raise field_error("volume_pgd", "required for train.method volume_pgd")
+        if self.lyapunov_type != "quadratic":
+            raise field_error("lyapunov.type", "train.method volume_pgd needs a quadratic V")
+        if self.init.method != "lqr":
+            raise field_error("init.method", "train.method volume_pgd starts from the lqr gain")
+        hidden, m = self.controller_hidden, int(system.m)
+        need = 2 * m + 2 * len(vp.start.clip)
+        if len(hidden) != 1 or hidden[0] < need:
+            raise field_error(
+                "controller.hidden",
+                f"train.method volume_pgd needs one hidden layer of width >= {need} (2 m for the "
+                f"gain, 2 per volume_pgd.start.clip state), got {hidden}",
+            )
+        if self.controller.activation != "leaky_relu":
+            raise field_error("controller.activation", "train.method volume_pgd needs leaky_relu")
+        if self.dtype != "float32":
+            raise field_error("dtype", "train.method volume_pgd trains in float32")
+        self._check_clip(system, vp.start.clip)
+        for i, st in enumerate(vp.stages):
+            self._check_stage(system, i, st, last=i == len(vp.stages) - 1)
+
+    def _check_clip(self, system: Any, names: list[str]) -> None:
+        from lyapverify.synthesis.models import linearise
+
+        _, B = linearise(system)
+        for k, name in enumerate(names):
+            if name not in system.state_names:
+                raise field_error(
+                    f"volume_pgd.start.clip[{k}]",
+                    f"unknown state {name!r}; expected one of {', '.join(system.state_names)}",
+                )
+            j = list(system.state_names).index(name)
+            if not float((B[j] ** 2).sum()) > 0:
+                raise field_error(
+                    f"volume_pgd.start.clip[{k}]", f"no control moves {name}'s next value at x*"
+                )
+
+    def _check_stage(self, system: Any, i: int, st: VolumePGDStage, last: bool) -> None:
+        where = f"volume_pgd.stages[{i}]"
+        c = self.condition
+        if last and st.M != c.M:
+            raise field_error(
+                f"{where}.M", f"the last stage trains the spec's own M = {c.M}, got {st.M}"
+            )
+        if st.sigma is not None:
+            if len(st.sigma) != st.M:
+                raise field_error(
+                    f"{where}.sigma", f"expected M={st.M} entries, got {len(st.sigma)}"
+                )
+            if st.M == c.M and [float(v) for v in st.sigma] != list(self.sigma):
+                raise field_error(
+                    f"{where}.sigma", f"at the spec's M = {c.M} the stage uses condition.sigma"
+                )
+        elif st.M != c.M and st.M not in SECTION6_SIGMA:
+            raise field_error(f"{where}.sigma", f"required for M = {st.M} (no default weights)")
+        if st.guard is not None:
+            from lyapverify.nets import rate_guard
+
+            try:
+                rate_guard(system, st.guard.state, st.guard.margin, f"{where}.guard")
+            except SpecError as e:
+                raise field_error(e.where or f"{where}.guard", e.message) from None
+        self._check_pocket(system, where, st.pocket)
+
+    def _check_pocket(self, system: Any, where: str, pocket: list[PocketBound]) -> None:
+        names = list(system.state_names)
+        lo = self.domain.lower if self.domain is not None else system.domain_lower.tolist()
+        up = self.domain.upper if self.domain is not None else system.domain_upper.tolist()
+        seen: set[int] = set()
+        for k, b in enumerate(pocket):
+            f = f"{where}.pocket[{k}]"
+            j = (
+                b.state
+                if isinstance(b.state, int)
+                else (names.index(b.state) if b.state in names else -1)
+            )
+            if not 0 <= j < len(names):
+                raise field_error(
+                    f"{f}.state",
+                    f"unknown state {b.state!r}; expected an index below {len(names)} or one of "
+                    f"{', '.join(names)}",
+                )
+            if j in seen:
+                raise field_error(f"{f}.state", f"state {names[j]} is bounded twice")
+            seen.add(j)
+            a, z = b.range
+            if not float(lo[j]) <= a < z <= float(up[j]):
+                raise field_error(
+                    f"{f}.range",
+                    f"expected [a, b] with {float(lo[j]):g} <= a < b <= {float(up[j]):g} "
+                    f"({names[j]}'s range in X), got {[a, z]}",
+                )
+
     # -- resolved values ---------------------------------------------------------------
     @property
     def spec_file(self) -> str:
@@ -505,6 +799,15 @@ class SynthesizeSpec(StrictModel):
     @property
     def sigma(self) -> tuple[float, ...]:
         return tuple(float(s) for s in self.condition.sigma)
+
+    def stage_sigma(self, stage: VolumePGDStage) -> tuple[float, ...]:
+        """The weights a ``volume_pgd`` stage trains with: its own, condition.sigma at the
+        spec's M, else the §6 weights of its M."""
+        if stage.sigma is not None:
+            return tuple(float(v) for v in stage.sigma)
+        if stage.M == self.condition.M:
+            return self.sigma
+        return SECTION6_SIGMA[stage.M]
 
     @property
     def total_timeout(self) -> float:

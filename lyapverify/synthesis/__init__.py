@@ -5,9 +5,11 @@ certified box loss), :mod:`~lyapverify.synthesis.data` (the growing dataset D),
 :mod:`~lyapverify.synthesis.boxes` (the training-time partition),
 :mod:`~lyapverify.synthesis.models` (Appendix F networks, LQR initialisation),
 :mod:`~lyapverify.synthesis.train` (:class:`Synthesizer`),
-:mod:`~lyapverify.synthesis.certify` (partition check), and
+:mod:`~lyapverify.synthesis.certify` (partition check),
 :mod:`~lyapverify.synthesis.runner` (task ``synthesize``: the train -> verify -> retrain ->
-grow-rho loop).
+grow-rho loop), :mod:`~lyapverify.synthesis.volume_pgd` (``train.method: volume_pgd``: PGD
+training with an explicit volume target) and :mod:`~lyapverify.synthesis.staged` (its stages,
+witnesses, proof and output, one spec in one process).
 """
 
 from __future__ import annotations

@@ -2,6 +2,8 @@
 
 - :func:`linearise`: ``A = df/dx``, ``B = df/du`` at the equilibrium (autograd, float64).
 - :func:`lqr`: discrete LQR gain ``K`` and Riccati matrix ``P`` for ``(A, B, Q, R)``.
+- :func:`lqr_gain`: the gain and quadratic certificate of a spec's ``init`` section (LQR,
+  optionally improved by :func:`search_gain`).
 - :func:`set_linear`: set an MLP controller's weights so that ``net(x) - net(x*) = -K (x - x*)``
   exactly (LeakyReLU pairs ``lrelu(v) - lrelu(-v) = (1 + a) v``), plus small noise on the
   unused units so that they can learn.
@@ -300,19 +302,22 @@ def search_gain(
     return best_z.reshape(m, n), -float(best_f)
 
 
-def initialise(
-    spec: Any,
+def lqr_gain(
+    init: Any,
     system: nn.Module,
-    controller: nets.Controller,
-    lyapunov: nn.Module,
+    M: int,
+    sigma: Sequence[float],
+    alpha: float,
     lower: torch.Tensor,
     upper: torch.Tensor,
     generator: torch.Generator,
-) -> dict[str, Any]:
-    """Apply ``spec.init`` (``lqr`` or ``random``) in place; returns what was done (for meta)."""
-    init = spec.init
-    if init.method == "random":
-        return {"method": "random"}
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """``(K [m, n], P [n, n], info)`` of an ``init`` spec section (:class:`InitSpec`): the
+    discrete LQR gain for its ``Q``, ``R`` (or its ``K``), improved by :func:`search_gain`
+    for the ``M``-step condition with ``sigma``, ``alpha`` when ``init.search_iters > 0``;
+    ``P`` is the Riccati matrix, or the gain's own closed-loop certificate
+    (:func:`closed_loop_lyapunov` of ``Q + K^T R K``) when the gain is not the LQR one. The
+    search draws its samples from ``generator``."""
     A, B = linearise(system)
     n, m = B.shape
     Q, R = _matrix(init.Q, n), _matrix(init.R, m)
@@ -327,9 +332,9 @@ def initialise(
             K,
             Q,
             R,
-            int(spec.condition.M),
-            spec.sigma,
-            spec.alpha_value_train,
+            int(M),
+            sigma,
+            alpha,
             lower,
             upper,
             int(init.level_samples),
@@ -340,14 +345,32 @@ def initialise(
     stable = bool(np.abs(np.linalg.eigvals(A - B @ K)).max() < 1.0)
     if (init.K is not None or searched is not None) and stable:
         P = closed_loop_lyapunov(A, B, K, Q + K.T @ R @ K)  # the gain's own certificate
+    return K, P, {"closed_loop_stable": stable, "gain_search": searched}
+
+
+def initialise(
+    spec: Any,
+    system: nn.Module,
+    controller: nets.Controller,
+    lyapunov: nn.Module,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    generator: torch.Generator,
+) -> dict[str, Any]:
+    """Apply ``spec.init`` (``lqr`` or ``random``) in place; returns what was done (for meta)."""
+    init = spec.init
+    if init.method == "random":
+        return {"method": "random"}
+    M, sigma, alpha = int(spec.condition.M), spec.sigma, spec.alpha_value_train
+    K, P, info = lqr_gain(init, system, M, sigma, alpha, lower, upper, generator)
     set_linear(controller, K, float(init.noise), generator)
     level = clean_level(
         system,
         controller,
         P,
-        int(spec.condition.M),
-        spec.sigma,
-        spec.alpha_value_train,
+        M,
+        sigma,
+        alpha,
         lower,
         upper,
         int(init.level_samples),
@@ -364,8 +387,8 @@ def initialise(
     return {
         "method": "lqr",
         "K": K.tolist(),
-        "closed_loop_stable": stable,
-        "gain_search": searched,
+        "closed_loop_stable": info["closed_loop_stable"],
+        "gain_search": info["gain_search"],
         "P": P.tolist(),
         "clean_level": level,
         "scale": scale,

@@ -14,11 +14,13 @@ Round r of :func:`run`:
 
 The loop stops when the certified volume grows by less than ``loop.tol`` (``loop.patience``
 rounds in a row) or after ``loop.rounds`` rounds. The best certified pair is exported to
-``output.dir`` (ONNX + state dicts + meta.json) with the ``verify`` spec that checks it, and
-is re-verified by the project's verifier (``lyapverify.verifier``; ``certify.formal:
-partition`` uses the partition check instead, and ``auto`` falls back to it if the verifier
-stage fails); the certified ROA volume is the
-Monte Carlo volume of {V <= rho} (10^6 samples x 10 seeds by default) at the proven rho.
+``<artifacts>/models`` (ONNX + state dicts + meta.json) with the ``verify`` spec that checks
+it, and is re-verified there by the project's verifier (``lyapverify.verifier``;
+``certify.formal: partition`` uses the partition check instead, and ``auto`` falls back to it
+if the verifier stage fails); the certified ROA volume is the Monte Carlo volume of
+{V <= rho} (10^6 samples x 10 seeds by default) at the proven rho. Only a certified pair is
+copied to ``output.dir``, which must be a fresh folder (:func:`check_output`, before any work;
+``lyapverify run --force`` lets a run replace the files there).
 
 Checkpoints (``<artifacts>/synthesis.ckpt.pt``) are written every ``train.checkpoint_every``
 steps and after each round; ``lyapverify run SPEC --resume`` continues from the last one.
@@ -47,6 +49,7 @@ from lyapverify.synthesis.train import Synthesizer, bounded_graph
 from lyapverify.tasks import RunContext, TaskResult
 
 CHECKPOINT = "synthesis.ckpt.pt"
+MODEL_FILES = ("controller.pt", "lyapunov.pt", "controller.onnx", "lyapunov.onnx")
 
 
 # --------------------------------------------------------------------------------------
@@ -484,11 +487,16 @@ def export_models(syn: Synthesizer, out_dir: Path) -> dict[str, Any]:
 
 
 def _fmt(v: float) -> str:
-    """rho rounded *down* to 6 significant digits (a proven level stays proven)."""
+    """rho rounded *down* to 6 significant digits (a proven level stays proven): the floor
+    of the float's exact decimal value, so ``1.0`` stays ``1.00000`` and the float read back
+    is never above ``v``."""
+    from decimal import ROUND_FLOOR, Decimal
+
     if v <= 0 or not math.isfinite(v):
         return repr(v)
     e = math.floor(math.log10(v)) - 5
-    return f"{math.floor(v / 10**e) * 10**e:.{max(-e, 0)}f}"
+    d = Decimal(v).scaleb(-e).to_integral_value(ROUND_FLOOR).scaleb(e)
+    return f"{d:.{max(-e, 0)}f}"
 
 
 def verify_spec_text(spec: Any, out_dir: Path, verify_spec: Path, rho: float) -> str:
@@ -600,8 +608,61 @@ def _run_verifier(verify_spec: Path, ctx: RunContext, t0: float) -> dict[str, An
 # --------------------------------------------------------------------------------------
 # the task
 # --------------------------------------------------------------------------------------
+def check_output(spec: Any, force: bool) -> None:
+    """Refuse, before any work, to write a certified pair over existing files: a non-empty
+    ``output.dir`` or an existing ``output.verify_spec`` is a UserError naming the field,
+    unless ``force`` (``lyapverify run --force``) lets the run replace them."""
+    out = Path(spec.output.dir)
+    where = f"{spec.spec_file}: output.dir"
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out} exists and is not a folder", where=where)
+    if force:
+        return
+    if out.is_dir() and any(out.iterdir()):
+        raise UserError(
+            f"{out} exists and is not empty; a synthesize run writes into a fresh folder "
+            "(name another output.dir, or pass --force to replace its files)",
+            where=where,
+        )
+    vs = spec.output.verify_spec
+    if vs is not None and Path(vs).exists():
+        raise UserError(
+            f"{vs} exists; a synthesize run never replaces a verify spec "
+            "(name another output.verify_spec, or pass --force to replace it)",
+            where=f"{spec.spec_file}: output.verify_spec",
+        )
+
+
+def install(spec: Any, stage: Path, rho: float, force: bool) -> tuple[Path, Path] | str:
+    """Copy the staged pair (models, ``meta.json``, ``train.json`` when present) into
+    ``output.dir`` and write its verify spec at ``output.verify_spec`` (default
+    ``<dir>/verify.yaml``); returns ``(dir, verify spec)``, or why nothing was written when
+    :func:`check_output` no longer passes (files appeared there during the run)."""
+    import shutil
+
+    try:
+        check_output(spec, force)
+    except UserError as err:
+        return str(err)
+    out_dir = Path(spec.output.dir)
+    vspec = Path(spec.output.verify_spec) if spec.output.verify_spec else out_dir / "verify.yaml"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for f in MODEL_FILES + ("meta.json", "train.json"):
+        if (stage / f).is_file():
+            shutil.copyfile(stage / f, out_dir / f)
+    vspec.parent.mkdir(parents=True, exist_ok=True)
+    vspec.write_text(verify_spec_text(spec, out_dir, vspec, rho))
+    return out_dir, vspec
+
+
 def run(spec: Any, ctx: RunContext) -> TaskResult:
-    """Train, verify, export; see the module docstring."""
+    """Train, verify, export; see the module docstring. ``train.method: volume_pgd`` runs
+    :func:`lyapverify.synthesis.staged.run` instead."""
+    check_output(spec, ctx.force)
+    if spec.train.method == "volume_pgd":
+        from lyapverify.synthesis.staged import run as run_stages
+
+        return run_stages(spec, ctx)
     t_start = time.monotonic()
     if spec.threads is not None:
         torch.set_num_threads(int(spec.threads))
@@ -658,7 +719,7 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
         seed=seed,
         progress=ctx.progress,
     )
-    # stage in the artifact folder, verify there, install only what is certified and larger
+    # stage in the artifact folder, verify there, install only what is certified
     stage = art / "models"
     checks = export_models(syn, stage)
     stage_spec = stage / "verify.yaml"
@@ -674,22 +735,7 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
         verification=final,
         models={"staged": str(stage), "onnx_check": checks},
     )
-    out_dir = Path(spec.output.dir)
-    vspec = Path(spec.output.verify_spec) if spec.output.verify_spec else out_dir / "verify.yaml"
-    kept = _existing_better(spec, out_dir, roa["volume"])
-    if certified and kept is not None:
-        # the models already there certify more: ship ours beside them, say so
-        out_dir = out_dir.with_name(out_dir.name + "_trained")
-        vspec = vspec.with_name(vspec.stem + "_trained" + vspec.suffix)
-        report["models"]["kept_existing"] = kept
-    if certified:
-        _install(stage, out_dir)
-        vspec.parent.mkdir(parents=True, exist_ok=True)
-        vspec.write_text(verify_spec_text(spec, out_dir, vspec, rho))
-        report["models"].update(dir=str(out_dir), verify_spec=str(vspec))
-    else:
-        out_dir = stage
-        report["models"].update(dir=str(stage), verify_spec=str(stage_spec), installed=False)
+    report["models"].update(dir=str(stage), verify_spec=str(stage_spec), installed=False)
     meta = {
         "written_by": f"lyapverify run {spec.spec_file} (task synthesize)",
         "system": spec.system.name,
@@ -713,10 +759,13 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
         "seed": seed,
         "onnx_check": checks,
     }
-    text = json.dumps(jsonable(meta), indent=1) + "\n"
-    (stage / "meta.json").write_text(text)
-    if out_dir != stage:
-        (out_dir / "meta.json").write_text(text)
+    (stage / "meta.json").write_text(json.dumps(jsonable(meta), indent=1) + "\n")
+    if certified:
+        done = install(spec, stage, rho, ctx.force)
+        if isinstance(done, str):
+            report["models"]["not_installed"] = done
+        else:
+            report["models"].update(dir=str(done[0]), verify_spec=str(done[1]), installed=True)
     if syn.lower.numel() == 2 and spec.roa.plot:
         fig = plot_certified_set(
             copy.deepcopy(syn.lyapunov).cpu().float(),
@@ -738,29 +787,6 @@ def _closed_loop(syn: Synthesizer):
     from lyapverify.problem import ClosedLoop
 
     return copy.deepcopy(ClosedLoop(syn.system, syn.controller)).cpu().float()
-
-
-def _existing_better(spec: Any, out_dir: Path, volume: float) -> dict[str, Any] | None:
-    """The models already in ``output.dir`` when their meta.json records a larger volume
-    (and ``output.overwrite`` is false), else None. Ours then go to ``<dir>_trained`` with
-    ``<verify_spec>_trained.yaml``."""
-    meta = out_dir / "meta.json"
-    if spec.output.overwrite or not meta.is_file():
-        return None
-    try:
-        old = json.loads(meta.read_text())
-        old_vol = float((old.get("roa") or {}).get("volume"))
-    except (ValueError, TypeError, OSError):
-        return None
-    return {"dir": str(out_dir), "volume": old_vol} if old_vol > volume else None
-
-
-def _install(stage: Path, out_dir: Path) -> None:
-    import shutil
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for f in ("controller.pt", "lyapunov.pt", "controller.onnx", "lyapunov.onnx"):
-        shutil.copyfile(stage / f, out_dir / f)
 
 
 def _table(report: dict[str, Any]) -> str:

@@ -27,6 +27,30 @@ class RateChannel:
     a: tuple[float, ...]
 
 
+@dataclass(frozen=True)
+class Symmetry:
+    """A linear symmetry of the plant: ``f(S x, P u) = S f(x, u)`` for every x, u, with
+    ``S = diag(state_signs)`` (``[n]``, each +-1) and ``P`` the permutation ``u -> u[:,
+    control_order]`` (``[m]`` indices). It maps the equilibrium, the control box and the domain
+    X onto themselves, so the image of a state of X (or of a box inside X) lies in X."""
+
+    state_signs: tuple[float, ...]
+    control_order: tuple[int, ...]
+
+    def states(self, x: torch.Tensor) -> torch.Tensor:
+        """``S x``: ``x: [B, n]`` (or ``[n]``) -> the same shape."""
+        return x * torch.as_tensor(self.state_signs, dtype=x.dtype, device=x.device)
+
+    def controls(self, u: torch.Tensor) -> torch.Tensor:
+        """``P u``: ``u: [B, m]`` -> ``[B, m]``."""
+        return u[..., list(self.control_order)]
+
+    def box(self, lo: torch.Tensor, up: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The image ``(lo', up')`` (each ``[n]``) of the box ``[lo, up]`` under ``S``."""
+        a, b = self.states(lo), self.states(up)
+        return torch.minimum(a, b), torch.maximum(a, b)
+
+
 class System(nn.Module):
     """Discrete-time plant ``f(x, u)``.
 
@@ -68,6 +92,11 @@ class System(nn.Module):
         raise SpecError(
             f"system {self.name!r} has no rate channel for state {state!r}", where=where
         )
+
+    def symmetries(self) -> tuple[Symmetry, ...]:
+        """The plant's linear symmetries other than the identity (:class:`Symmetry`); none by
+        default. Training uses them to search the images of the verifier's counterexamples."""
+        return ()
 
     # -- common -------------------------------------------------------------------------
     @property

@@ -1,4 +1,4 @@
-"""Planar (2D) quadrotor (Appendix F).
+"""Planar (2D) quadrotor (Appendix F, ``appendix:dynamics``).
 
 State ``x = [x, z, theta, x_dot, z_dot, theta_dot]``, controls the two rotor thrusts
 ``u = [u1, u2]``:
@@ -8,13 +8,17 @@ State ``x = [x, z, theta, x_dot, z_dot, theta_dot]``, controls the two rotor thr
     theta_ddot =  (l / I) (u1 - u2)
 
 Velocities always take an explicit Euler step, ``v+ = v + dt a``. The positions q take one of
-two (``position_integration``):
+two (``position_integration``), which give the two plants in use:
 
-- ``explicit_euler`` (default, with ``dt = 0.05``): ``q+ = q + dt v`` (the OLD velocities);
-- ``midpoint``: ``q+ = q + dt (v + v+) / 2``. With ``dt = 0.01`` this is the benchmark plant of
-  Yang et al. (2024), whose systems the paper evaluates (§6; their ``create_quadrotor2d_model``
-  is ``SecondOrderDiscreteTimeSystem`` with ``dt = 0.01`` and a midpoint position step).
-  Appendix F gives no time step. The paper's Table 3 quadrotor rows are for this plant.
+- ``explicit_euler`` (the default, with the default ``dt = 0.05``): ``q+ = q + dt v`` (the OLD
+  velocities). This is the plant the paper states; Appendix F says: "All systems are
+  discretized using explicit Euler integration with a time step of Δt = 0.05 s".
+- ``midpoint``: ``q+ = q + dt (v + v+) / 2``. With ``{dt: 0.01, position_integration:
+  midpoint}`` this is the 2D quadrotor benchmark plant of Yang et al. (2024), on whose systems
+  the paper evaluates ("We evaluate our generalized Lyapunov synthesis approach on three
+  systems presented in [Yang et al. 2024]: inverted pendulum, path tracking, and 2D
+  quadrotor"); their ``create_quadrotor2d_model`` is ``SecondOrderDiscreteTimeSystem`` with
+  ``dt = 0.01`` and a midpoint position step.
 
 The hover equilibrium is explicit: ``x_eq = 0``, ``u_eq = (mg/2, mg/2)``, and ``u`` is limited
 to ``[0, thrust_ratio * u_eq]`` per rotor (2.5 in the paper).
@@ -29,7 +33,7 @@ from typing import Any
 import torch
 
 from lyapverify.errors import SpecError
-from lyapverify.systems.base import RateChannel, System
+from lyapverify.systems.base import RateChannel, Symmetry, System
 
 POSITION_INTEGRATIONS = ("explicit_euler", "midpoint")
 
@@ -84,6 +88,11 @@ class Quadrotor2D(System):
                 where=where,
             )
         return RateChannel(5, self._dt * self._l / self._I, (1.0, -1.0))
+
+    def symmetries(self) -> tuple[Symmetry, ...]:
+        """The mirror ``x -> -x``: x, theta, x_dot and theta_dot change sign and the rotors
+        swap (u1 <-> u2); z and z_dot keep theirs (gravity). X, x* and u* are mirror-symmetric."""
+        return (Symmetry((-1.0, 1.0, -1.0, -1.0, 1.0, -1.0), (1, 0)),)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``x: [B, 6]``, ``u: [B, 2]`` -> ``x_next: [B, 6]``."""
