@@ -10,7 +10,9 @@
 - :func:`falsified_level`: a level rho_f such that the condition fails for every
   rho > rho_f, with its witness (the upper end of a rho bisection).
 
-All search is seeded (``seed``) and runs on the condition's device and dtype.
+All search is seeded (``seed``) and runs on the condition's device and dtype. A
+``deadline`` (a ``time.perf_counter()`` value) stops a search early, keeping what it
+found: stopping early only loses counterexamples, it never makes one up.
 """
 
 from __future__ import annotations
@@ -146,13 +148,15 @@ def _pgd(
     center: torch.Tensor,
     frozen: torch.Tensor | None = None,
     score: Callable[[torch.Tensor, float], torch.Tensor] = violation,
+    deadline: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Ascend ``score`` (default :func:`~lyapverify.unroll.violation`) from ``x: [B, n]``,
     clipped to ``[lo, up]`` (``[B, n]`` or ``[n]``); coordinates where ``frozen: [B, n]``
     (bool) is set keep their start value.
 
     Returns the best point of each start, its score and outputs. Step sizes decay
-    geometrically from ``step0`` to ``step0 / 100``.
+    geometrically from ``step0`` to ``step0 / 100``; no step starts after ``deadline``
+    (a ``time.perf_counter()`` value).
     """
     best_x = x.detach().clone()
     with torch.no_grad():
@@ -162,6 +166,8 @@ def _pgd(
     v2 = torch.zeros_like(x)
     decay = (0.01) ** (1.0 / max(steps - 1, 1))
     for k in range(steps):
+        if _past(deadline):
+            break
         xg = x.detach().requires_grad_(True)
         with torch.enable_grad():
             y = cond(xg)
@@ -194,6 +200,11 @@ def _pgd(
         best_x = torch.where(better[:, None], x, best_x)
         best_y = torch.where(better[:, None], y, best_y)
     return best_x, best_v, best_y
+
+
+def _past(deadline: float | None) -> bool:
+    """Whether ``deadline`` (a ``time.perf_counter()`` value, or None: never) has passed."""
+    return deadline is not None and time.perf_counter() > deadline
 
 
 def _default(value: Any, problem: Any, attr: str, fallback: Any) -> Any:
@@ -268,14 +279,62 @@ def find_counterexamples(
     refine: float = 0.125,
     refine_rounds: int = 4,
     relative: bool = True,
+    deadline: float | None = None,
 ) -> Counterexamples:
     """States violating eq:verifier_condition, found by PGD, worst first.
 
-    ``target``: a :class:`~lyapverify.problem.VerificationProblem` or an
-    :class:`~lyapverify.unroll.UnrolledCondition`. ``lower``/``upper`` (``[n]``) default to
-    the condition's domain; ``tol`` and ``origin_box`` to the problem's (0 for a bare
-    condition); ``rho`` overrides the problem's / condition's level.
+    A falsifier, cheap enough to call every training epoch: every point it returns violates
+    the condition in the condition's dtype; an empty result proves nothing.
 
+    Parameters
+    ----------
+    target : VerificationProblem or UnrolledCondition
+        A :class:`~lyapverify.problem.VerificationProblem`, or the
+        :class:`~lyapverify.unroll.UnrolledCondition` of ``problem.condition_module()``.
+    lower, upper : torch.Tensor, optional
+        ``[n]``: the box to search (default: the condition's domain X).
+    n_starts : int, default 4096
+        PGD starts per round.
+    steps : int, default 50
+        PGD steps per start.
+    restarts : int, default 1
+        Rounds, each with fresh starts.
+    step_size : "auto" or float, default "auto"
+        ``"auto"``: 1/8 of each box width, decaying to 1/800.
+    tol, origin_box : float, optional
+        Slack of the decrease and box rows, and the excluded box around x* (default: the
+        problem's; 0 for a bare condition).
+    seed : int, optional
+        Seed of the starts (the search is deterministic for a given seed).
+    device : optional
+        Run on this device (default: the problem's).
+    method : {"sign", "adam"}, default "sign"
+        Sign-gradient steps or Adam.
+    rho : float, optional
+        The level (default: the problem's / condition's; infinite: the decrease side alone).
+    max_return : int, optional
+        Keep at most this many points.
+    face_starts : float, default 0.125
+        Share of starts on a face of the box, that coordinate held at its bound.
+    refine : float, default 0.125
+        Share of ``n_starts`` added in each refinement round.
+    refine_rounds : int, default 4
+        Refinement rounds per restart (0: the search phase only).
+    relative : bool, default True
+        At a finite level, climb :func:`relative_violation` instead of the plain violation.
+    deadline : float, optional
+        A ``time.perf_counter()`` value after which no PGD step starts.
+
+    Returns
+    -------
+    Counterexamples
+        ``x [K, n]`` (violating states, worst first), ``violation [K]`` (> 0), ``y [K, K_out]``
+        (the condition's outputs there), ``best_violation`` (the largest violation any start
+        reached; <= 0 when none was found: how close the search came), ``seconds``, and
+        ``extra["stopped"] == "deadline"`` when the deadline ended it.
+
+    Notes
+    -----
     Each of ``restarts`` rounds runs two phases:
 
     - *search*: ``n_starts`` uniform starts in the box minus the open origin box, a
@@ -289,9 +348,27 @@ def find_counterexamples(
       (:func:`refine_starts`). The failures of trained pairs can sit in pockets
       that a coarse step jumps over; the search's best points lie next to them.
 
+    ``deadline`` (a ``time.perf_counter()`` value, default none) ends the search early:
+    no PGD step starts after it, and ``extra["stopped"]`` is ``"deadline"``.
+
     The result holds only points with violation > 0 in the condition's dtype (the plain
     :func:`~lyapverify.unroll.violation`, also in ``best_violation``); confirm them with
-    :func:`recheck_by_simulation`.
+    :func:`recheck_by_simulation` (float64, the plain modules) before calling them
+    counterexamples.
+
+    Examples
+    --------
+    >>> from lyapverify import find_counterexamples, nets
+    >>> from lyapverify.problem import VerificationProblem
+    >>> from lyapverify.systems import get_system
+    >>> system = get_system("pendulum")
+    >>> problem = VerificationProblem(
+    ...     system, nets.appendix_f_controller(system), nets.appendix_f_lyapunov(system),
+    ...     M=3, sigma=(0.3, 1.5, 1.2), alpha=0.001, lower=system.domain_lower,
+    ...     upper=system.domain_upper, origin_box=0.012, rho=1.0)
+    >>> ce = find_counterexamples(problem, n_starts=1024, steps=20, seed=0)
+    >>> ce.x.shape[1], bool((ce.violation > 0).all())
+    (2, True)
     """
     if method not in ("sign", "adam"):
         raise ValueError(f"method must be 'sign' or 'adam', got {method!r}")
@@ -323,7 +400,7 @@ def find_counterexamples(
 
     def run(x0: torch.Tensor, step: torch.Tensor, frozen: torch.Tensor | None):
         bx, bs, by = _pgd(
-            cond, x0, lo, up, int(steps), step, tol, method, hole, center, frozen, score
+            cond, x0, lo, up, int(steps), step, tol, method, hole, center, frozen, score, deadline
         )
         bv = violation(by, tol)
         xs.append(bx[bv > 0])
@@ -340,10 +417,14 @@ def find_counterexamples(
         bx, bs, bv = run(x0, step0, frozen)
         best = max(best, bv)
         for _ in range(int(refine_rounds) if n_refine > 0 else 0):
+            if _past(deadline):
+                break
             x1 = refine_starts(bx, bs, -(-n_refine // copies), copies, lo, up, g)
             x1 = torch.minimum(torch.maximum(project_out_of_hole(x1, center, hole), lo), up)
             bx, bs, bv = run(x1, step0 / 8.0, None)
             best = max(best, bv)
+        if _past(deadline):
+            break
     x, v, y = torch.cat(xs), torch.cat(vs), torch.cat(ys)
     order = torch.argsort(v, descending=True)
     if max_return is not None:
@@ -357,6 +438,7 @@ def find_counterexamples(
         steps=int(steps),
         restarts=int(restarts),
         seconds=time.perf_counter() - t0,
+        extra={"stopped": "deadline"} if _past(deadline) else {},
     )
 
 
@@ -491,13 +573,16 @@ class LevelSearch:
     decrease side failing there), so the condition is false for every ``rho > falsified``;
     ``None`` when PGD found no failure of the decrease side at all. ``clean``: the largest
     level probed at which PGD found no counterexample (``None`` if none was), a candidate
-    for the verifier. ``probes``: ``[(rho, found)]`` in order.
+    for the verifier. ``probes``: ``[(rho, found)]`` in order. ``timed_out``: the search
+    stopped at its deadline (``falsified`` is still a confirmed level, perhaps not the
+    smallest one).
     """
 
     falsified: float | None
     witness: dict[str, Any] | None
     clean: float | None
     probes: list[tuple[float, bool]]
+    timed_out: bool = False
 
 
 def falsified_level(
@@ -506,21 +591,27 @@ def falsified_level(
     rtol: float = 0.01,
     max_rounds: int = 12,
     rho_start: float = math.inf,
+    deadline: float | None = None,
     **pgd: Any,
 ) -> LevelSearch:
     """Bisect on rho with PGD for the smallest level at which the condition is falsified.
 
     Start at ``rho_start`` (default: no level, i.e. the decrease side alone); each
     confirmed counterexample lowers the falsified level to its V, each clean probe raises
-    the clean level; stop when they are within ``rtol`` or after ``max_rounds`` probes.
+    the clean level; stop when they are within ``rtol``, after ``max_rounds`` probes, or
+    at ``deadline`` (a ``time.perf_counter()`` value; ``timed_out`` is then set).
     ``pgd`` goes to :func:`find_counterexamples` (seeded per probe unless given).
     """
     hi, witness, lo = None, None, 0.0
     clean: float | None = None
     probes: list[tuple[float, bool]] = []
     rho = rho_start
+    timed_out = False
     for r in range(int(max_rounds)):
-        ce = find_counterexamples(problem, rho=rho, **{"seed": r, **pgd})
+        if _past(deadline):
+            timed_out = True
+            break
+        ce = find_counterexamples(problem, rho=rho, deadline=deadline, **{"seed": r, **pgd})
         found = False
         if len(ce) > 0:
             rc = recheck_by_simulation(problem, ce.x, rho=math.inf)  # decrease side only
@@ -536,6 +627,9 @@ def falsified_level(
                     "reason": rc.reasons[i],
                 }
         probes.append((float(rho), found))
+        if _past(deadline):  # a cut-short probe is not clean; its witness still counts
+            timed_out = True
+            break
         if not found:
             if hi is None:
                 break  # the decrease side holds wherever PGD looked
@@ -544,4 +638,6 @@ def falsified_level(
         if hi is not None and lo > 0 and hi - lo <= rtol * hi:
             break
         rho = 0.5 * (lo + hi) if lo > 0 else 0.8 * hi
-    return LevelSearch(falsified=hi, witness=witness, clean=clean, probes=probes)
+    return LevelSearch(
+        falsified=hi, witness=witness, clean=clean, probes=probes, timed_out=timed_out
+    )

@@ -35,7 +35,7 @@ from lyapverify.report import exit_code, format_table, jsonable, write_json
 
 SUMMARY = "summary.json"
 # worst first: the batch's exit code is that of its worst status
-SEVERITY = {"error": 4, "falsified": 3, "unknown": 2, "verified": 0, "certified": 0}
+SEVERITY = {"error": 4, "falsified": 3, "unknown": 2, "verified": 0, "certified": 0, "holds_on_samples": 0}
 
 
 def status_exit_code(status: str) -> int:

@@ -17,8 +17,16 @@ import numpy as np
 
 from lyapverify import __version__
 
-# status -> process exit code (DESIGN.md: 0 proven, 1 falsified, 3 unknown)
-EXIT_CODES = {"verified": 0, "certified": 0, "falsified": 1, "unknown": 3}
+# status -> process exit code (DESIGN.md): 0 the check the spec asks for passed, 1 falsified,
+# 3 unknown. A proof says verified or certified; rl-certify's sampled check without a proof
+# says holds_on_samples (docs/rl.md), also 0, but never a proof's word.
+EXIT_CODES = {
+    "verified": 0,
+    "certified": 0,
+    "holds_on_samples": 0,
+    "falsified": 1,
+    "unknown": 3,
+}
 
 
 def exit_code(status: str) -> int:
@@ -69,8 +77,15 @@ def write_json(report: dict[str, Any], path: Path) -> None:
     os.replace(tmp, path)
 
 
+def exact(v: float | None) -> str:
+    """A float as ``repr`` writes it (the shortest text that reads back as the same float),
+    for values a user copies, such as a proven level rho; ``-`` for None."""
+    return "-" if v is None else repr(float(v))
+
+
 def format_table(rows: list[list[Any]], header: list[str] | None = None) -> str:
-    """A plain aligned text table (no dependency)."""
+    """A plain aligned text table (no dependency). Floats get 4 significant digits: pass
+    a value that must be exact as text (:func:`exact`)."""
 
     def cell(v: Any) -> str:
         if v is None:

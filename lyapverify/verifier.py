@@ -89,11 +89,78 @@ def run(spec: Any, ctx: Any):
 
 
 def verify(target: Any, **overrides: Any) -> VerifyResult:
-    """Verify a spec file (path), a validated ``VerifySpec`` or a ``VerificationProblem``.
+    """Prove eq:verifier_condition and measure the certified region, as ``lyapverify run``.
 
-    Overrides: ``rho`` (number or "auto"), ``timeout``, ``device``, ``seed``, ``progress``
-    (default False), ``artifact_dir``, ``checkpoint`` (path) and ``resume``, ``roa_samples``,
-    ``roa_trials``, ``plot``, and any ``verifier:`` setting (``method``, ``batch_size``, ...).
+    Proves that for every x in X minus the open origin box, V(x) >= rho or the M-step
+    condition holds (-F(x) >= -tolerance and x_{k+1..k+M} in X), by branch-and-bound on the
+    exported ONNX graph of the condition; then {V <= rho} is a certified inner approximation
+    of the region of attraction. Nothing is written to disk unless ``artifact_dir`` or
+    ``checkpoint`` is given.
+
+    Parameters
+    ----------
+    target : str, pathlib.Path, VerifySpec or VerificationProblem
+        A ``task: verify`` spec file, a validated
+        :class:`lyapverify.spec.verify.VerifySpec`, or a
+        :class:`lyapverify.problem.VerificationProblem` built in Python (its ``rho``, ``None``
+        meaning ``auto``, is the level unless ``rho`` is given).
+    **overrides
+        ``rho`` : float or "auto"
+            The level to prove; ``"auto"`` searches the largest provable level.
+        ``timeout`` : float
+            Seconds before the result is ``unknown`` (default: the spec's
+            ``verifier.timeout``, 600 for a problem).
+        ``device`` : str
+            ``"cpu"`` (default) or ``"cuda"``.
+        ``seed`` : int
+            Seed of PGD and of the Monte Carlo volume (default: the spec's, 0 for a problem).
+        ``progress`` : bool
+            Progress bars on stderr (default False).
+        ``artifact_dir`` : str or Path
+            Folder for ``condition.onnx`` and, for 2-D systems, ``certified_set.png``.
+        ``checkpoint`` : str or Path, and ``resume`` : bool
+            Checkpoint file of the search, and whether to continue from it.
+        ``roa_samples``, ``roa_trials`` : int
+            Monte Carlo samples per trial and trials (default 10**6 and 10).
+        ``plot`` : bool
+            Write ``certified_set.png`` for 2-D systems (needs ``artifact_dir``).
+        any ``verifier:`` setting
+            ``method``, ``batch_size``, ``dtype``, ``quadratic``, ``alpha_gap``, ...
+            (docs/spec-reference.md).
+
+    Returns
+    -------
+    VerifyResult
+        Its fields are the JSON report's keys: ``status`` (``"verified"``, ``"falsified"``
+        or ``"unknown"``), ``rho`` (the proven level), ``roa`` (``volume``, ``std``,
+        ``fraction``, ``domain_volume``, ...; None unless verified), ``bab`` (``domains``,
+        ``proven_volume``, ``undecided_volume``, ...), ``counterexample`` (None, or ``x``,
+        ``reason``, ``V``, ``F``, confirmed by float64 simulation), ``proven`` (the claim in
+        words), ``timing``, ``precision``, ``export``; ``report()`` gives the dict.
+
+    Raises
+    ------
+    lyapverify.errors.UserError
+        A bad spec, model or setting (one line naming the field), before any search.
+
+    Examples
+    --------
+    >>> from lyapverify import verify
+    >>> res = verify("specs/pendulum_M3.yaml", roa_samples=10**5, roa_trials=1)
+    >>> res.status, res.rho
+    ('verified', 1.01248)
+
+    A problem built in Python, at a level searched by the verifier:
+
+    >>> from lyapverify import nets
+    >>> from lyapverify.problem import VerificationProblem
+    >>> from lyapverify.systems import get_system
+    >>> system = get_system("pendulum")
+    >>> problem = VerificationProblem(
+    ...     system, nets.appendix_f_controller(system), nets.appendix_f_lyapunov(system),
+    ...     M=3, sigma=(0.3, 1.5, 1.2), alpha=0.001, lower=system.domain_lower,
+    ...     upper=system.domain_upper, origin_box=0.012)
+    >>> res = verify(problem, rho="auto", timeout=60)  # doctest: +SKIP
     """
     from lyapverify.spec.verify import RoaSpec, VerifierSpec
 
@@ -328,7 +395,7 @@ def _verify_problem(
     t_bab = 0.0
     if rho is not None:
         t0 = time.perf_counter()
-        cex, falsifier = _pgd(problem, pdev, rho, seed, pgd_kw)
+        cex, falsifier = _pgd(problem, pdev, rho, seed, pgd_kw, deadline)
         timing["pgd_s"] = time.perf_counter() - t0
         if cex is not None:
             status, final_rho, bres = "falsified", rho, None
@@ -494,11 +561,12 @@ def _verify_problem(
     )
 
 
-def _pgd(problem, pdev, rho, seed, pgd_kw):
-    """PGD before the search: the worst float64-confirmed counterexample, or None."""
+def _pgd(problem, pdev, rho, seed, pgd_kw, deadline=None):
+    """PGD before the search: the worst float64-confirmed counterexample, or None.
+    ``deadline`` (``time.perf_counter()``) cuts the search short, keeping what it found."""
     from lyapverify.attack import find_counterexamples, recheck_by_simulation
 
-    ce = find_counterexamples(pdev, rho=rho, seed=seed, **pgd_kw)
+    ce = find_counterexamples(pdev, rho=rho, seed=seed, deadline=deadline, **pgd_kw)
     info = {
         "starts": ce.n_starts,
         "steps": ce.steps,
@@ -506,6 +574,8 @@ def _pgd(problem, pdev, rho, seed, pgd_kw):
         "candidates": len(ce),
         "seconds": ce.seconds,
     }
+    if ce.extra.get("stopped"):
+        info["stopped"] = ce.extra["stopped"]
     if len(ce) == 0:
         return None, info
     rc = recheck_by_simulation(problem, ce.x[:256], rho=rho)
@@ -536,11 +606,39 @@ def _level_range(graph, cfg) -> tuple[float, float]:
     return lo, hi
 
 
+def _pgd_bracket(search, pdev, rtol, pgd_kw, deadline) -> None:
+    """The upper end of the rho bisection by PGD (:func:`lyapverify.attack.falsified_level`),
+    written into ``search``, and the first level to try. A level search cut short by the
+    deadline is marked ``timed_out`` and run again by ``--resume``; the lowest confirmed
+    level of both runs is kept (each has a float64-confirmed witness)."""
+    from lyapverify.attack import falsified_level
+
+    ls = falsified_level(pdev, rtol=rtol, max_rounds=10, deadline=deadline, **pgd_kw)
+    search["falsified_level"] = {
+        "falsified": ls.falsified,
+        "clean": ls.clean,
+        "probes": [list(p) for p in ls.probes],
+        "timed_out": ls.timed_out,
+    }
+    search.setdefault("lo", search["v_min"])
+    search.setdefault("hi_falsified", None)
+    search.setdefault("hi_unknown", None)
+    search.setdefault("probes", [])
+    old = search["hi_falsified"]
+    if ls.falsified is not None and (old is None or ls.falsified < old):
+        search["hi_falsified"], search["witness"] = ls.falsified, ls.witness
+    search.setdefault("witness", None)
+    uppers = [h for h in (search["hi_falsified"], search["hi_unknown"]) if h is not None]
+    if uppers:
+        search["current"] = max(search["lo"], min(uppers) * (1.0 - 0.5 * rtol))
+    else:
+        search["current"] = search["v_max"]
+
+
 def _search_rho(
     problem, pdev, graph, bab, cfg, state, search, deadline, progress, save, seed, pgd_kw, rtol
 ):
     """rho: auto. Bisection between a proven and a falsified level, one search tree."""
-    from lyapverify.attack import falsified_level
     from lyapverify.bab import BaBState
 
     tt = {"pgd_s": 0.0, "bab_s": 0.0}
@@ -548,25 +646,10 @@ def _search_rho(
         state = BaBState.initial(graph, cfg)
     if "v_min" not in search:
         search["v_min"], search["v_max"] = _level_range(graph, cfg)
-    if "falsified_level" not in search:
+    if "falsified_level" not in search or search["falsified_level"].get("timed_out"):
         t0 = time.perf_counter()
-        ls = falsified_level(pdev, rtol=rtol, max_rounds=10, **pgd_kw)
+        _pgd_bracket(search, pdev, rtol, pgd_kw, deadline)
         tt["pgd_s"] = time.perf_counter() - t0
-        search["falsified_level"] = {
-            "falsified": ls.falsified,
-            "clean": ls.clean,
-            "probes": [list(p) for p in ls.probes],
-        }
-        search["witness"] = ls.witness
-        search["lo"] = search["v_min"]
-        search["hi_falsified"] = ls.falsified
-        search["hi_unknown"] = None
-        search["probes"] = []
-        hi = ls.falsified
-        if hi is None:
-            search["current"] = search["v_max"]
-        else:
-            search["current"] = max(search["v_min"], hi * (1.0 - 0.5 * rtol))
     cex_best = search.get("witness")
     bres = best = None
     while True:
@@ -689,42 +772,78 @@ def _statement(problem: Any, status: str, rho: float | None, cfg: Any) -> str:
     return f"undecided: part of {region} is neither proven nor falsified"
 
 
+def _volume_units(res: VerifyResult) -> str:
+    """``[theta]·[theta_dot]``: the unit of a volume of X, the product of the states' units."""
+    names = (res.problem.get("system") or {}).get("state_names") or []
+    return "·".join(f"[{n}]" for n in names) if names else "the product of the state units"
+
+
+def _bracket_row(rs: dict[str, Any]) -> str:
+    """The rho bracket of ``rho: auto`` with what each end is: proven or not (the lower end),
+    falsified or undecided (the upper end)."""
+    from lyapverify.report import exact
+
+    lo, hi = rs["bracket"]
+    if rs.get("proven") is not None:
+        low = "lower end proven"
+    else:
+        low = "lower end not proven (the least V on X minus the origin box)"
+    if hi is None or not math.isfinite(hi):
+        high = "no upper end (the top level of V on X was proven)"
+    elif rs.get("falsified") is not None and hi == rs["falsified"]:
+        high = "upper end falsified (a float64-confirmed counterexample has V equal to it)"
+    else:
+        high = "upper end undecided (neither proven nor falsified)"
+    return f"[{exact(lo)}, {exact(hi)}]: {low}, {high}"
+
+
+def _volume_rows(res: VerifyResult) -> list[list[Any]]:
+    """The proven volume of BaB and the Monte Carlo volume of {V <= rho} ∩ X."""
+    rows: list[list[Any]] = []
+    b = res.bab
+    if b.get("region_volume"):
+        frac = b["proven_volume"] / b["region_volume"]
+        rows.append(
+            [
+                "proven volume of X minus the origin box",
+                f"{b['proven_volume']:.6g} of {b['region_volume']:.6g} ({100 * frac:.2f}%)",
+            ]
+        )
+    if b.get("undecided_volume"):
+        rows.append(["undecided volume", f"{b['undecided_volume']:.6g}"])
+    if res.roa:
+        r = res.roa
+        rows.append(
+            [
+                "ROA volume of {V <= rho} ∩ X",
+                f"{r['volume']:.6g} +- {r['std']:.3g} of |X| = {r['domain_volume']:.6g} "
+                f"({100 * r['fraction']:.2f}% of X; Monte Carlo mean +- std of "
+                f"{r['trials']} trials x {r['samples']} samples)",
+            ]
+        )
+    if rows:
+        rows.append(["volume units", _volume_units(res)])
+    return rows
+
+
 def format_result(res: VerifyResult) -> str:
-    from lyapverify.report import format_table
+    """The terminal table of a verify job: rho at full precision (``repr``), the volumes
+    with what they measure and their units, and the rho bracket of ``rho: auto``."""
+    from lyapverify.report import exact, format_table
 
     c = res.condition
-    rows = [
+    rows: list[list[Any]] = [
         ["status", res.status],
-        ["rho", res.rho],
+        ["rho", exact(res.rho)],
         ["condition", f"M={c['M']}, sigma={c['sigma']}, alpha={c['alpha']:g}"],
         ["origin box (excluded)", f"max|x - x*| < {c['origin_box']:g}"],
         ["tolerance", f"{c['tolerance']:g}"],
     ]
     b = res.bab
-    if b.get("region_volume"):
-        frac = b["proven_volume"] / b["region_volume"] if b["region_volume"] else None
-        rows.append(
-            [
-                "proven volume",
-                f"{b['proven_volume']:.6g} of {b['region_volume']:.6g}"
-                + (f" ({100 * frac:.2f}%)" if frac is not None else ""),
-            ]
-        )
-    if b.get("undecided_volume"):
-        rows.append(["undecided volume", f"{b['undecided_volume']:.6g}"])
+    rows.extend(_volume_rows(res))
     rows.append(["BaB", f"{b['domains']} domains, {b['iterations']} iterations, {b['method']}"])
     if res.rho_search:
-        rs = res.rho_search
-        rows.append(["rho bracket", f"[{rs['bracket'][0]:.6g}, {rs['bracket'][1]:.6g}]"])
-    if res.roa:
-        r = res.roa
-        rows.append(
-            [
-                "ROA volume",
-                f"{r['volume']:.6g} +- {r['std']:.3g} "
-                f"({100 * r['fraction']:.2f}% of X, {r['trials']} x {r['samples']} samples)",
-            ]
-        )
+        rows.append(["rho bracket", _bracket_row(res.rho_search)])
     if res.counterexample:
         ce = res.counterexample
         rows.append(["counterexample", f"x = {[round(v, 6) for v in ce['x']]}"])

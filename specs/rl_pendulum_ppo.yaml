@@ -1,8 +1,10 @@
-# Paper §5 / Table 1: generalized Lyapunov certificate for the shipped SB3 PPO policy on
-# Gymnasium Pendulum-v1, plus the one-step baseline (M=1). Appendix D's loss and optimiser
-# with the robust data schedule (fresh states every epoch, margin 0.01, mined hard states
-# and perturbations of them);
-# specs/rl_pendulum_ppo_paper.yaml is the paper-exact recipe (fixed 20,000 rollouts).
+# Paper §5 / Table 1: the sampled check of the shipped generalized Lyapunov certificate
+# (models/rl/pendulum_ppo_certificate.pt, robust recipe) for the shipped SB3 PPO policy on
+# Gymnasium Pendulum-v1, M = 15, and of its one-step baseline (M = 1), on 10,000 fresh test
+# states, with Figures 3-5 and the ONNX exports. Loads the certificate: seconds, no training.
+# Status holds_on_samples means F <= 0 at every test state; that is not a proof
+# (specs/rl_pendulum_ppo_formal.yaml is the formal one). specs/train_rl_pendulum_ppo.yaml
+# trains the certificate again.
 #   lyapverify run specs/rl_pendulum_ppo.yaml --json out/rl_pendulum_ppo.json
 task: rl-certify
 env: pendulum
@@ -12,9 +14,6 @@ alpha: 0.02
 beta: 0.01
 delta: 0.05
 baseline_M: 1
-train: {recipe: robust, n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4,
-        plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3,
-        margin: 0.01, resample_every: 1, mine_every: 10, mine_pool: 100000, mine_keep: 2000,
-        mine_local: 4, mine_local_scale: 0.01}
+certificate: ../models/rl/pendulum_ppo_certificate.pt
 n_test: 10000
 seed: 0

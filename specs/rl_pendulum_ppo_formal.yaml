@@ -1,6 +1,6 @@
 # Beyond the paper: prove F <= 0 (eq:lyapunov_residual, M = 15, sigma(x) from the step-weight
 # network with its softmax inside the graph) for the shipped PPO pendulum certificate
-# (models/rl/pendulum_ppo_certificate.pt, from specs/rl_pendulum_ppo.yaml), by
+# (models/rl/pendulum_ppo_certificate.pt, from specs/train_rl_pendulum_ppo.yaml), by
 # branch and bound on the exported 15-step graph, over [-pi, pi] x [-8, 8] minus the open box
 # max(|theta|, |theta_dot|) < 0.05. Loads the certificate (no training); 27.5 minutes of BaB.
 #   lyapverify run specs/rl_pendulum_ppo_formal.yaml --json out/rl_pendulum_ppo_formal.json

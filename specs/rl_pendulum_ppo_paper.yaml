@@ -1,5 +1,9 @@
-# Paper §5 / Table 1 with the paper-exact recipe (Appendix D): 20,000 fixed training
-# rollouts, no margin, no mining. Compare specs/rl_pendulum_ppo.yaml (robust, the default).
+# Paper §5 / Table 1: the sampled check of the shipped paper-recipe certificate
+# (models/rl/pendulum_ppo_paper_certificate.pt: Appendix D exactly, 20,000 fixed training
+# rollouts) for the shipped SB3 PPO policy on Gymnasium Pendulum-v1, M = 15, and of its
+# one-step baseline (M = 1), on 10,000 fresh test states. Loads the certificate: seconds, no
+# training. specs/train_rl_pendulum_ppo_paper.yaml trains it again; compare
+# specs/rl_pendulum_ppo.yaml (the robust recipe).
 #   lyapverify run specs/rl_pendulum_ppo_paper.yaml --json out/rl_pendulum_ppo_paper.json
 task: rl-certify
 env: pendulum
@@ -9,7 +13,6 @@ alpha: 0.02
 beta: 0.01
 delta: 0.05
 baseline_M: 1
-train: {recipe: paper, n_train: 20000, epochs: 1000, batch_size: 256, lr: 5.0e-4,
-        plateau_factor: 0.5, plateau_patience: 500, grad_clip: 5.0, width: 64, depth: 3}
+certificate: ../models/rl/pendulum_ppo_paper_certificate.pt
 n_test: 10000
 seed: 0

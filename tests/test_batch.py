@@ -115,6 +115,10 @@ def test_worst_status_order():
     assert worst_status(["verified", "unknown", "certified"]) == "unknown"
     assert worst_status(["unknown", "falsified", "verified"]) == "falsified"
     assert worst_status(["falsified", "error"]) == "error"
+    # a sampled rl-certify pass counts as passed, never above a real unknown
+    assert worst_status(["holds_on_samples", "unknown"]) == "unknown"
+    assert worst_status(["unknown", "holds_on_samples"]) == "unknown"
+    assert worst_status(["holds_on_samples", "verified"]) in ("holds_on_samples", "verified")
     assert [
         batch_mod.status_exit_code(s) for s in ("verified", "falsified", "unknown", "error")
     ] == [0, 1, 3, 2]

@@ -56,7 +56,10 @@ def test_tiny_end_to_end(tmp_path, capsys, ppo_policy):
     out = tmp_path / "r.json"
     code = main(["run", str(spec), "--json", str(out), "--no-progress"])
     r = json.loads(out.read_text())
-    assert code == (0 if r["status"] == "certified" else 3)
+    # a sampled check is never called by a proof's word
+    assert r["status"] in ("holds_on_samples", "unknown")
+    assert code == (0 if r["status"] == "holds_on_samples" else 3)
+    assert "not a proof" in r["claim"]
     for key in (
         "satisfied_fraction",
         "n_test",
@@ -137,7 +140,8 @@ def test_tiny_end_to_end(tmp_path, capsys, ppo_policy):
     assert r2["baseline_satisfied_fraction"] == r["baseline_satisfied_fraction"]
     # the formal section: what was proven, in volumes that add up, soundly
     f = r2["formal"]
-    assert f["status"] in ("proven", "falsified", "unknown")
+    assert f["status"] in ("verified", "falsified", "unknown")
+    assert r2["status"] == f["status"]  # with formal:, the proof decides the status
     total = f["proven_volume"] + f["falsified_volume"] + f["undecided_volume"]
     assert total == pytest.approx(f["region_volume"], rel=1e-6)
     assert f["region_volume"] == pytest.approx(2 * np.pi * 16 - 0.1**2, rel=1e-6)
@@ -259,3 +263,60 @@ def test_shipped_certificate_evaluates_without_training(tmp_path, name, algo):
     assert r["satisfied_fraction"] >= 0.99
     assert r["satisfied_fraction"] > r["baseline_satisfied_fraction"] + 0.03
     assert r["weight_bins"][-1] > 0.5  # weight concentrates at the end of the horizon
+
+
+# --------------------------------------------------------------------------------------
+# status words and the shipped specs
+# --------------------------------------------------------------------------------------
+def test_status_words_keep_sampling_apart_from_proof():
+    from lyapverify.report import exit_code
+    from lyapverify.rl.certify import job_status
+
+    passed = {"satisfied_fraction": 1.0, "violations": 0}
+    failed = {"satisfied_fraction": 0.99, "violations": 3}
+    status, claim = job_status(passed, 100, None)
+    assert status == "holds_on_samples" and exit_code(status) == 0
+    assert "not a proof" in claim and "every one of the 100" in claim
+    status, claim = job_status(failed, 100, None)
+    assert status == "unknown" and exit_code(status) == 3 and "3 of the 100" in claim
+    formal = {"n_counterexamples": 24, "proven_fraction_of_region": 0.336}
+    for proof, code in (("verified", 0), ("falsified", 1), ("unknown", 3)):
+        status, claim = job_status(passed, 100, {**formal, "status": proof})
+        assert status == proof and exit_code(status) == code
+        assert "the sampled check (not a proof)" in claim
+    assert "24 float64-confirmed" in job_status(passed, 100, {**formal, "status": "falsified"})[1]
+    assert "33.60%" in job_status(failed, 100, {**formal, "status": "unknown"})[1]
+
+
+SHIPPED_RL = sorted((REPO / "specs").glob("rl_*.yaml"))
+
+
+@pytest.mark.parametrize("spec", SHIPPED_RL, ids=[p.stem for p in SHIPPED_RL])
+def test_shipped_rl_specs_load_their_certificate(spec):
+    """Every shipped rl_*.yaml evaluates a shipped certificate; training is in train_rl_*."""
+    from lyapverify.spec import load_spec
+
+    m = load_spec(spec).model
+    assert m.certificate is not None and m.certificate.is_file(), spec.name
+    assert m.certificate.parent == (REPO / "models" / "rl").resolve()
+    assert "train" not in load_spec(spec).raw
+    t = load_spec(REPO / "specs" / f"train_{spec.name.replace('_formal', '')}")
+    assert t.model.certificate is None and "train" in t.raw
+    for key in ("env", "M", "alpha", "beta", "delta"):
+        assert getattr(t.model, key) == getattr(m, key), key
+    assert t.model.policy.file == m.policy.file
+
+
+def test_shipped_pendulum_ppo_spec_evaluates_in_seconds(tmp_path, capsys):
+    import time
+
+    t0 = time.perf_counter()
+    out = tmp_path / "r.json"
+    code = main(["run", str(REPO / "specs" / "rl_pendulum_ppo.yaml"), "--json", str(out)])
+    wall = time.perf_counter() - t0
+    r = json.loads(out.read_text())
+    assert r["train"]["loaded"] and r["baseline"]["train"]["loaded"]  # nothing was trained
+    assert r["status"] == "holds_on_samples" and code == 0  # 100.00% of 10,000 states
+    assert r["satisfied_fraction"] == 1.0 and r["n_test"] == 10000
+    assert "not a proof" in capsys.readouterr().out
+    assert wall < 120, f"{wall:.0f} s"  # 11 s measured on 2 shared cores

@@ -22,7 +22,7 @@ from lyapverify import nets
 from lyapverify.bab import BranchAndBound
 from lyapverify.cli import main
 from lyapverify.export import to_onnx
-from lyapverify.verifier import VerifyResult, verify
+from lyapverify.verifier import VerifyResult, format_result, verify
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_bab import WeakenedController, lqr_pendulum, simulate_violation  # noqa: E402
@@ -162,6 +162,117 @@ def test_timeout_is_unknown_with_undecided_volume(tmp_path):
     assert math.isclose(
         r["bab"]["undecided_volume"] + r["bab"]["proven_volume"], r["bab"]["region_volume"]
     )
+
+
+FLAGSHIP = REPO / "specs" / "pendulum_M3.yaml"
+
+
+def test_timeout_bounds_the_rho_search_of_the_flagship():
+    """rho: auto on the flagship with timeout 0.5 s: the PGD level search before the
+    bisection stops at the deadline too (it ran 30 s of PGD, ignoring it), so the job ends
+    in seconds with unknown and an undecided, not a proven, lower end."""
+    t0 = time.perf_counter()
+    res = verify(FLAGSHIP, rho="auto", timeout=0.5)
+    wall = time.perf_counter() - t0
+    assert res.status == "unknown" and res.rho is None
+    assert wall < 15.0, f"--timeout 0.5 ran {wall:.1f} s"
+    assert res.timing["pgd_s"] < 5.0
+    assert res.rho_search["pgd_levels"]["timed_out"] is True
+    assert res.rho_search["proven"] is None
+    assert "lower end not proven" in format_result(res)
+
+
+def test_timeout_bounds_the_cli_job(tmp_path):
+    spec = tmp_path / "auto.yaml"
+    spec.write_text(
+        FLAGSHIP.read_text()
+        .replace("../models", str(REPO / "models"))
+        .replace("rho: 1.01248", "rho: auto")
+    )
+    t0 = time.perf_counter()
+    rc = main(["run", str(spec), "--timeout", "0.5", "--no-progress", "--out", str(tmp_path)])
+    assert rc == 3
+    assert time.perf_counter() - t0 < 15.0
+
+
+def test_pgd_stops_at_its_deadline():
+    from lyapverify.attack import falsified_level, find_counterexamples
+    from tests.test_bab import make_problem
+
+    p = make_problem(M=1)
+    t0 = time.perf_counter()
+    ce = find_counterexamples(p, n_starts=4096, steps=10**6, deadline=t0 + 0.3)
+    assert time.perf_counter() - t0 < 5.0 and ce.extra["stopped"] == "deadline"
+    free = find_counterexamples(p, n_starts=64, steps=5, seed=0)
+    assert "stopped" not in free.extra
+    t0 = time.perf_counter()
+    ls = falsified_level(p, n_starts=4096, steps=10**6, deadline=t0 + 0.3)
+    assert time.perf_counter() - t0 < 5.0 and ls.timed_out
+    assert ls.clean is None  # a probe cut short is never called clean
+
+
+# --------------------------------------------------------------------------------------
+# the terminal table
+# --------------------------------------------------------------------------------------
+def _result(**kw) -> VerifyResult:
+    base = dict(
+        status="verified",
+        rho=17.81139538944,
+        condition={"M": 1, "sigma": [1.0], "alpha": 0.001, "origin_box": 0.01, "tolerance": 0.0},
+        roa={
+            "volume": 3.059,
+            "std": 0.00792,
+            "fraction": 0.76475,
+            "domain_volume": 4.0,
+            "samples": 20000,
+            "trials": 2,
+        },
+        bab={
+            "domains": 954,
+            "iterations": 10,
+            "method": "crown",
+            "proven_volume": 3.9996,
+            "region_volume": 3.9996,
+            "undecided_volume": 0.0,
+        },
+        timing={"verify_s": 1.0, "roa_s": 0.1},
+        counterexample=None,
+        problem={"system": {"state_names": ["theta", "theta_dot"]}},
+    )
+    base.update(kw)
+    return VerifyResult(**base)
+
+
+def _row(table: str, label: str) -> str:
+    rows = [ln for ln in table.splitlines() if ln.startswith(label + "  ")]
+    assert len(rows) == 1, table
+    return rows[0][len(label) :].strip()
+
+
+def test_table_says_what_each_volume_is_with_units_and_rho_in_full():
+    bracket = {"proven": 17.81139538944, "falsified": 17.951642590969946, "not_proven": None}
+    res = _result(rho_search={**bracket, "bracket": [17.81139538944, 17.951642590969946]})
+    t = format_result(res)
+    assert _row(t, "rho") == "17.81139538944"  # repr, not 4 significant digits
+    assert float(_row(t, "rho")) == res.rho
+    assert _row(t, "proven volume of X minus the origin box").startswith("3.9996 of 3.9996")
+    roa = _row(t, "ROA volume of {V <= rho} ∩ X")
+    assert "3.059 +- 0.00792 of |X| = 4" in roa and "Monte Carlo" in roa and "2 trials" in roa
+    assert _row(t, "volume units") == "[theta]·[theta_dot]"
+    b = _row(t, "rho bracket")
+    assert b.startswith("[17.81139538944, 17.951642590969946]")
+    assert "lower end proven" in b and "upper end falsified" in b
+
+
+def test_table_bracket_of_an_undecided_search():
+    rs = {"proven": None, "falsified": None, "not_proven": 1.19, "bracket": [7.9e-07, 1.19]}
+    res = _result(status="unknown", rho=None, roa=None, rho_search=rs)
+    t = format_result(res)
+    assert _row(t, "rho") == "-"
+    b = _row(t, "rho bracket")
+    assert "lower end not proven" in b and "upper end undecided" in b
+    assert "lower end proven" not in b and "falsified (" not in b
+    assert "ROA volume" not in t
 
 
 # --------------------------------------------------------------------------------------

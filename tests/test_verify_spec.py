@@ -169,6 +169,54 @@ def test_bad_inputs_one_line_naming_the_field(models, edit, field, words):
     assert words in msg, msg
 
 
+def _onnx_plant(models: Path, declared: bool = True) -> None:
+    """The pendulum as an ONNX plant ``dyn.onnx`` (x [B, 2], u [B, 1]); with ``declared``
+    False its input widths are left out, so only the spec fields give them."""
+    s = get_system("pendulum")
+    path = models / "dyn.onnx"
+    to_onnx(s, (torch.zeros(2, 2), torch.zeros(2, 1)), path, input_names=["x", "u"])
+    if not declared:
+        m = onnx.load(path)
+        for vi in m.graph.input:
+            vi.type.tensor_type.shape.dim[1].Clear()  # neither a value nor a name
+        onnx.save(m, path)
+
+
+@pytest.mark.parametrize(
+    "system,domain,field,words",
+    [
+        ({"x_eq": [0, 0, 0]}, None, "system.x_eq", "expected 2 entries (the plant dyn.onnx"),
+        ({"u_eq": [0, 0]}, None, "system.u_eq", "expected 1 entry (the plant dyn.onnx"),
+        ({"u_lower": [-6, -6], "u_upper": [6, 6]}, None, "system.u_lower", "expected 1 entry"),
+        ({"u_eq": [0], "u_lower": [-6], "u_upper": [6, 7]}, None, "system.u_upper", "1 entries"),
+        ({"state_names": ["theta"]}, None, "system.state_names", "expected 2 entries"),
+        ({}, ([-1, -1, -1], [1, 1, 1]), "domain.lower", "expected 2 entries"),
+    ],
+)
+def test_onnx_plant_field_lengths_name_the_spec_field(models, system, domain, field, words):
+    _onnx_plant(models)
+    d = _base()
+    d["system"] = {"onnx": "dyn.onnx", **system}
+    if domain is not None:
+        d["domain"] = {"lower": domain[0], "upper": domain[1]}
+    msg = _error(d, models)
+    assert f"t.yaml: {field}: " in msg, msg
+    assert words in msg, msg
+    assert "dyn.onnx:" not in msg  # the spec field is at fault, not the plant file
+
+
+def test_undeclared_plant_widths_come_from_the_domain(models):
+    _onnx_plant(models, declared=False)
+    d = _base()
+    d["system"] = {"onnx": "dyn.onnx", "x_eq": [0, 0, 0], "u_eq": [0]}
+    msg = _error(d, models)
+    assert "t.yaml: system.x_eq: expected 2 entries (like domain.lower), got 3" in msg, msg
+    d["system"] = {"onnx": "dyn.onnx", "u_eq": [0], "u_lower": [-6, -6], "u_upper": [6, 6]}
+    assert "t.yaml: system.u_lower: expected 1 entry (like system.u_eq)" in _error(d, models)
+    d["system"] = {"onnx": "dyn.onnx", "x_eq": [0, 0], "u_eq": [0]}  # consistent: validates
+    assert _validate(d, models).model.system.x_eq == [0.0, 0.0]
+
+
 def test_model_shape_and_weight_errors_at_build(models):
     d = _base()
     d["controller"] = {"K": [[1.0, 2.0, 3.0]]}

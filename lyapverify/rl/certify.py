@@ -15,8 +15,16 @@
 6. draws Figures 3–5 and exports ``policy.onnx``, ``certificate.onnx``, ``weights.onnx``
    (each checked against onnxruntime).
 
-``status`` is ``certified`` when F ≤ 0 on every sampled test state, else ``unknown``. This
-is the paper's sampled check, not a proof (the report's ``claim`` says so).
+``status`` (:func:`job_status`) names what was shown, in words that keep a sampled check
+apart from a proof:
+
+- without ``formal:``, the paper's sampled check: ``holds_on_samples`` (exit 0) when F ≤ 0
+  at every sampled test state, which is not a proof; else ``unknown`` (exit 3);
+- with ``formal:``, the proof's outcome (:mod:`lyapverify.rl.formal`): ``verified`` (exit 0,
+  F ≤ 0 proven on all of X minus the excluded box), ``falsified`` (exit 1, a float64-confirmed
+  state with F > 0) or ``unknown`` (exit 3).
+
+The report's ``claim`` says the same in a sentence.
 """
 
 from __future__ import annotations
@@ -54,6 +62,34 @@ from lyapverify.systems.base import System
 from lyapverify.tasks import RunContext, TaskResult
 
 N_BINS_STATES = 10_000  # Table 2 averages over this many test states
+SAMPLED_PASS = "holds_on_samples"  # the sampled check passed: never a proof's word
+
+
+def job_status(main: dict[str, Any], n_test: int, formal: dict[str, Any] | None) -> tuple[str, str]:
+    """``(status, claim)`` of an rl-certify report from the sampled check ``main``
+    (``satisfied_fraction``, ``violations``) and the ``formal`` section (None: not run)."""
+    sampled = (
+        f"F <= 0 at every one of the {n_test} sampled test states outside the delta-ball"
+        if main["satisfied_fraction"] == 1.0
+        else f"F > 0 at {main['violations']} of the {n_test} sampled test states"
+    )
+    if formal is None:
+        status = SAMPLED_PASS if main["satisfied_fraction"] == 1.0 else "unknown"
+        return status, f"sampled check (paper §5), not a proof: {sampled}"
+    status = formal["status"]
+    if status == "verified":
+        claim = "formal proof: F <= 0 on all of X minus the excluded box (formal.claim)"
+    elif status == "falsified":
+        claim = (
+            f"falsified: F > 0 at {formal['n_counterexamples']} float64-confirmed states "
+            "(formal.counterexamples)"
+        )
+    else:
+        claim = (
+            f"undecided: the formal proof covers {100 * formal['proven_fraction_of_region']:.2f}% "
+            "of X minus the excluded box, and found no counterexample"
+        )
+    return status, f"{claim}; the sampled check (not a proof): {sampled}"
 
 
 # -- loading -----------------------------------------------------------------------------
@@ -391,6 +427,26 @@ def run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         torch.set_num_threads(threads)
 
 
+def _equilibrium(spec: RLCertifySpec, system, policy, blob, dtype, device):
+    """``(x_eq [n], obs_eq [d], J_eq, info)``: estimated from a rollout of the policy
+    (:func:`estimate_equilibrium`), or, for a stored certificate, the point it was trained
+    at (its V is built on that ``obs_eq`` and ``J_eq``; no rollout needed)."""
+    if blob is not None and "x_eq" in blob:
+        x_eq = torch.as_tensor(blob["x_eq"], dtype=dtype, device=device)
+        info: dict[str, Any] = {"x_eq": x_eq.tolist(), "loaded_from": str(spec.certificate)}
+    else:
+        x_eq, info = estimate_equilibrium(
+            system, policy, spec.equilibrium.steps, spec.equilibrium.tail
+        )
+    info["inside_delta_ball"] = bool(float(x_eq.norm()) < spec.delta) if spec.delta > 0 else False
+    if blob is not None:
+        obs_eq = torch.as_tensor(blob["obs_eq"], dtype=dtype, device=device)
+        return x_eq, obs_eq, float(blob["J_eq"]), info
+    obs_eq = observe(system, x_eq.reshape(1, -1))[0]
+    J_eq = float(policy.J(obs_eq.reshape(1, -1).float()).reshape(()))
+    return x_eq, obs_eq, J_eq, info
+
+
 def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
     t_start = time.perf_counter()
     seed = spec.seed if ctx.seed is None else int(ctx.seed)
@@ -412,19 +468,8 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
     )
     blob = _load_certificate(spec.certificate, Ms, spec) if spec.certificate is not None else None
 
-    # 1. the practical equilibrium (rollout from the upright state itself)
-    x_eq, eq_info = estimate_equilibrium(
-        system, policy, spec.equilibrium.steps, spec.equilibrium.tail
-    )
-    obs_eq = observe(system, x_eq.reshape(1, -1))[0]
-    J_eq = float(policy.J(obs_eq.reshape(1, -1).float()).reshape(()))
-    eq_info["inside_delta_ball"] = (
-        bool(float(x_eq.norm()) < spec.delta) if spec.delta > 0 else False
-    )
-    if blob is not None:
-        obs_eq = torch.as_tensor(blob["obs_eq"], dtype=dtype, device=device)
-        J_eq = float(blob["J_eq"])
-        eq_info["loaded_from"] = str(spec.certificate)
+    # 1. the practical equilibrium (rollout from the upright state itself), or the stored one
+    x_eq, obs_eq, J_eq, eq_info = _equilibrium(spec, system, policy, blob, dtype, device)
 
     # 2. training data: rollouts of max(M) steps; the M=1 data is their first step
     timing: dict[str, float] = {}
@@ -583,10 +628,10 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
         timing["formal_s"] = time.perf_counter() - t0
     main = results[spec.M]
     base = results.get(spec.baseline_M) if spec.baseline_M is not None else None
+    status, claim = job_status(main, spec.n_test, formal)
     report = {
-        "status": "certified" if main["satisfied_fraction"] == 1.0 else "unknown",
-        "claim": "sampled check (paper §5): F <= 0 at every one of n_test sampled states outside the "
-        "delta-ball; not a formal proof",
+        "status": status,
+        "claim": claim,
         "env": spec.env,
         "recipe": meta["recipe"],
         "train_margin": meta["margin"],
@@ -651,4 +696,4 @@ def _run(spec: RLCertifySpec, ctx: RunContext) -> TaskResult:
     table = format_table(
         rows, ["env", "policy", "M", "N_test", "% F<=0", "weight % per 20% of horizon"]
     )
-    return TaskResult(report=report, table=table)
+    return TaskResult(report=report, table=f"{table}\n{claim}")

@@ -480,7 +480,11 @@ def formal_report(
     seed: int = 0,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run :func:`prove` as the spec's ``formal:`` section asks; the report's ``formal`` entry."""
+    """Run :func:`prove` as the spec's ``formal:`` section asks; the report's ``formal`` entry.
+
+    Its ``status`` is the branch and bound's: ``verified`` (F ≤ 0 proven on all of X minus
+    the excluded box), ``falsified`` (a float64-confirmed state with F > 0) or ``unknown``.
+    """
     from lyapverify.bab import BaBConfig
 
     problem = formal_problem(system.cpu(), policy, cert, sigma, alpha, origin_box=delta)
@@ -520,7 +524,7 @@ def formal_report(
     draw_progress(fig_t, res.trace)
     trace = res.trace
     step = max(1, len(trace) // 200)
-    status = {"verified": "proven", "falsified": "falsified"}.get(res.status, "unknown")
+    status = res.status if res.status in ("verified", "falsified") else "unknown"
     return {
         "status": status,
         "claim": (

@@ -27,6 +27,7 @@ Shape checks of ONNX files against the system happen when the problem is built
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -364,6 +365,8 @@ class VerifySpec(StrictModel):
                     )
         if self.system.onnx is not None and self.domain is None:
             raise field_error("domain", "required for an ONNX plant (system.onnx)")
+        if self.system.onnx is not None:
+            _check_plant_shapes(self.system, self.domain)
         return self
 
     @property
@@ -374,6 +377,60 @@ class VerifySpec(StrictModel):
     def rho_value(self) -> float | None:
         """The given rho, or None for ``auto``."""
         return None if self.rho == "auto" else float(self.rho)
+
+
+def _onnx_plant_widths(path: Any) -> tuple[int | None, int | None]:
+    """The widths ``(n, m)`` an ONNX plant declares for its inputs ``x: [B, n]``,
+    ``u: [B, m]``; None where it declares none, or when the file cannot be read (the plant
+    loader reports that, naming the file)."""
+    try:
+        import onnx
+
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception:  # noqa: BLE001 - any unreadable file is reported when it is loaded
+        return None, None
+    init = {t.name for t in model.graph.initializer}
+    ins = [i for i in model.graph.input if i.name not in init]
+    if len(ins) != 2:
+        return None, None
+    widths: list[int | None] = []
+    for vi in ins:
+        tt = vi.type.tensor_type
+        dims = list(tt.shape.dim) if tt.HasField("shape") else []
+        ok = len(dims) == 2 and dims[1].HasField("dim_value")
+        widths.append(int(dims[1].dim_value) if ok else None)
+    return widths[0], widths[1]
+
+
+def _check_plant_shapes(system: SystemSpec, domain: Domain) -> None:
+    """The lengths of an ONNX plant's spec fields: ``x_eq``, ``state_names`` and the
+    ``domain`` against the plant's state width, ``u_eq``, ``u_lower``, ``u_upper`` against
+    its control width. The widths come from the file where it declares them, else from the
+    first spec field that gives one (``domain.lower`` for the states); a mismatch names the
+    spec field, not the plant file."""
+    n_file, m_file = _onnx_plant_widths(system.onnx)
+    plant = Path(str(system.onnx)).name
+    states = [
+        ("domain.lower", domain.lower),
+        ("domain.upper", domain.upper),
+        ("system.x_eq", system.x_eq),
+        ("system.state_names", system.state_names),
+    ]
+    controls = [
+        ("system.u_eq", system.u_eq),
+        ("system.u_lower", system.u_lower),
+        ("system.u_upper", system.u_upper),
+    ]
+    for fields, width, what in ((states, n_file, "x"), (controls, m_file, "u")):
+        given = [(k, v) for k, v in fields if v is not None]
+        if width is not None:
+            ref = f"the plant {plant} takes {what} [B, {width}]"
+        elif given:
+            width, ref = len(given[0][1]), f"like {given[0][0]}"
+        for key, value in given:
+            if len(value) != width:
+                entries = "entry" if width == 1 else "entries"
+                raise field_error(key, f"expected {width} {entries} ({ref}), got {len(value)}")
 
 
 def case_dir_spec(
