@@ -638,20 +638,58 @@ def _cat_results(parts: list) -> BoundResult:
 def compute_bounds(
     model, lower, upper, method: str = "crown", *, C=None, dtype=None, device=None, **kw
 ):
-    """Bounds ``(lb, ub)``, each ``[B, k]`` (or ``[B, S]`` with ``C``), over input boxes.
+    """Sound lower and upper bounds of a graph's outputs over input boxes.
 
-    Args:
-        model: ``.onnx`` path, ``onnx.ModelProto``, ``torch.nn.Module`` (pass
-            ``input_shapes``/``example_inputs``), :class:`Graph` or :class:`BoundedGraph`.
-        lower, upper: ``[B, n]`` or ``[n]``; for several graph inputs also a tuple/list/dict
-            with one entry per input.
-        method: ``"ibp"``, ``"crown"`` or ``"alpha-crown"``.
-        dtype, device: working precision/device (default: ``lower``'s if it is a float tensor,
-            else float32 on CPU).
-        **kw: passed to :meth:`BoundedGraph.bound` (and ``input_shapes``/``example_inputs`` to
-            the loader).
+    For every box ``b`` and every input ``x`` with ``lower[b] <= x <= upper[b]``:
+    ``lb[b] <= model(x) <= ub[b]``, for the real-number semantics of the graph's weights up
+    to rounding in the working precision (docs/bounds.md, "Float soundness").
 
-    Outputs are all graph outputs flattened per sample and concatenated in graph order.
+    Parameters
+    ----------
+    model : str, pathlib.Path, onnx.ModelProto, torch.nn.Module, Graph or BoundedGraph
+        An ``.onnx`` file or model, or a module (then pass ``input_shapes``, e.g. ``(2,)``,
+        or ``example_inputs``; it is exported to ONNX at opset 17 and bound to its live
+        parameters, so ``lb`` and ``ub`` carry gradients). A :class:`BoundedGraph` is reused
+        as it is (build one to bound many batches).
+    lower, upper : torch.Tensor or array-like
+        ``[B, n]`` or ``[n]`` (one box); for a graph with several inputs also a
+        tuple/list/dict with one entry per input.
+    method : {"ibp", "crown", "alpha-crown"}, default "crown"
+        The bound method.
+    C : torch.Tensor, optional
+        Bound ``C y`` instead of ``y``: ``[S, k]`` shared or ``[B, S, k]`` per box.
+    dtype, device : optional
+        Working precision and device (default: ``lower``'s if it is a float tensor, else
+        float32 on CPU).
+    **kw
+        Passed to :meth:`BoundedGraph.bound` (``alpha_iterations``, ``need_upper``,
+        ``ref_bounds``, ...), and ``input_shapes`` / ``example_inputs`` to the loader.
+
+    Returns
+    -------
+    lb, ub : torch.Tensor
+        ``[B, k]`` each (``[B, S]`` with ``C``); ``k`` counts all graph outputs, flattened
+        per sample and concatenated in graph order.
+
+    Raises
+    ------
+    lyapverify.errors.UserError
+        An unknown ``method``; an ONNX operator without a bound rule raises
+        ``UnsupportedOperatorError`` naming the operator and node.
+
+    Examples
+    --------
+    >>> import torch
+    >>> from lyapverify import compute_bounds
+    >>> net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.ReLU(), torch.nn.Linear(8, 1))
+    >>> lo = torch.tensor([[-1.0, -1.0], [0.0, 0.0]])
+    >>> up = torch.tensor([[1.0, 1.0], [0.5, 0.5]])
+    >>> lb, ub = compute_bounds(net, lo, up, method="crown", input_shapes=(2,))
+    >>> lb.shape, ub.shape
+    (torch.Size([2, 1]), torch.Size([2, 1]))
+    >>> x = lo[1] + (up[1] - lo[1]) * torch.rand(1000, 2)
+    >>> bool(((net(x) >= lb[1]) & (net(x) <= ub[1])).all())
+    True
     """
     if METHODS.get(str(method).lower()) is None:
         raise UserError(f"unknown bound method {method!r} (expected ibp, crown or alpha-crown)")
