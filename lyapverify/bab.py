@@ -1190,7 +1190,7 @@ class BranchAndBound:
         near = ~proven & ((dec_raw >= 0) | (lvl_raw >= 0))
         return proven, near, torch.maximum(dec_raw, lvl_raw)
 
-    def _step(self, state: BaBState, batch: Boxes, dtype: torch.dtype, rho: float, offset: float):
+    def _step(self, state: BaBState, batch: Boxes, dtype: torch.dtype, rho: float, offset: float):  # noqa: C901 - one search iteration: bound, float rule, split, attack in one loop body
         cfg = self.config
         self._bound_s = 0.0
         out = _StepOut(

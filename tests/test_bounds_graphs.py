@@ -143,7 +143,7 @@ class RandomNet(torch.nn.Module):
             elif name == "sum_concat":
                 w = w + 1
 
-    def forward(self, x):
+    def forward(self, x):  # noqa: C901 - a test graph exercising many operators
         h = x
         li = 0
         for name in self.layers:

@@ -358,7 +358,7 @@ def _attrs(node) -> dict:
     return out
 
 
-def _load_proto(proto, input_shapes, source: str, bind: dict | None = None) -> Graph:
+def _load_proto(proto, input_shapes, source: str, bind: dict | None = None) -> Graph:  # noqa: C901 - ONNX node-by-node import with one branch per construct
     g = Graph()
     g.source = source
     bind = bind or {}
@@ -448,7 +448,7 @@ class _ProbeError(Exception):
         super().__init__(f"{node.name}: {err}")
 
 
-def _classify(g: Graph, nodes: list[Node], inits: dict, bind: dict):
+def _classify(g: Graph, nodes: list[Node], inits: dict, bind: dict):  # noqa: C901 - value-kind inference: one case per operator family
     src = g.source
     kind: dict[str, str] = {"": CONST}
     for name in inits:

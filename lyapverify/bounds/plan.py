@@ -350,7 +350,7 @@ class _Compiler:
         atoms = _fuse_clip_chains(self.atoms, out)
         return Plan(atoms, out, n, self.dtype, self.device)
 
-    def lower(self, nd: Node):
+    def lower(self, nd: Node):  # noqa: C901 - lowering: one case per affine operator
         op = nd.op
         data_in = [i for i in nd.inputs if self.is_data(i)]
         if op in AFFINE_OPS:

@@ -366,7 +366,7 @@ def mine_hard_states(
     return out, info
 
 
-def train_certificate(
+def train_certificate(  # noqa: C901 - the certificate's training loop and its schedule
     cert: Certificate,
     sigma: StepWeights,
     data: Rollouts | None,
