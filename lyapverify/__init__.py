@@ -20,7 +20,7 @@ from __future__ import annotations
 import importlib
 import os
 
-__version__ = "0.1.0"
+from lyapverify.version import __version__ as __version__
 
 # public name -> (module, attribute; None: the module itself)
 _LAZY: dict[str, tuple[str, str | None]] = {
@@ -52,7 +52,7 @@ def run_spec(spec: str | os.PathLike, **options: object) -> dict:
     """
     from pathlib import Path
 
-    from lyapverify.cli import run_spec as run
+    from lyapverify.run import run_spec as run
     from lyapverify.tasks import RunContext
 
     options.setdefault("progress", False)

@@ -641,3 +641,28 @@ def falsified_level(
     return LevelSearch(
         falsified=hi, witness=witness, clean=clean, probes=probes, timed_out=timed_out
     )
+
+
+def falsify_before_search(problem, pdev, rho, seed, pgd_kw, deadline=None):
+    """PGD before the search: ``(the worst float64-confirmed counterexample or None, the
+    report's falsifier block)``; ``pdev`` is ``problem`` on the search's device.
+    ``deadline`` (``time.perf_counter()``) cuts the search short, keeping what it found."""
+    ce = find_counterexamples(pdev, rho=rho, seed=seed, deadline=deadline, **pgd_kw)
+    info = {
+        "starts": ce.n_starts,
+        "steps": ce.steps,
+        "best_violation": ce.best_violation,
+        "candidates": len(ce),
+        "seconds": ce.seconds,
+    }
+    if ce.extra.get("stopped"):
+        info["stopped"] = ce.extra["stopped"]
+    if len(ce) == 0:
+        return None, info
+    rc = recheck_by_simulation(problem, ce.x[:256], rho=rho)
+    first = rc.first()
+    if first is not None:
+        first["found_by"] = "PGD before the search"
+        first["rho"] = float(rho)
+    info["confirmed"] = int(rc.confirmed.sum())
+    return first, info

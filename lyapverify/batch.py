@@ -35,7 +35,14 @@ from lyapverify.report import exit_code, format_table, jsonable, write_json
 
 SUMMARY = "summary.json"
 # worst first: the batch's exit code is that of its worst status
-SEVERITY = {"error": 4, "falsified": 3, "unknown": 2, "verified": 0, "certified": 0, "holds_on_samples": 0}
+SEVERITY = {
+    "error": 4,
+    "falsified": 3,
+    "unknown": 2,
+    "verified": 0,
+    "certified": 0,
+    "holds_on_samples": 0,
+}
 
 
 def status_exit_code(status: str) -> int:
@@ -318,7 +325,7 @@ def summary_row(entry: SpecEntry, report: dict[str, Any], mode: str) -> dict[str
 
 
 def error_report(entry: SpecEntry, message: str, tb: str = "") -> dict[str, Any]:
-    from lyapverify import __version__
+    from lyapverify.version import __version__
 
     rep = {
         "task": entry.task,
@@ -367,7 +374,7 @@ class Job:
 
 
 class SpecJob(Job):
-    """A whole spec on one worker (:func:`lyapverify.cli.run_spec`)."""
+    """A whole spec on one worker (:func:`lyapverify.run.run_spec`)."""
 
     def start(self) -> list:
         from lyapverify.distributed import Task
@@ -408,11 +415,11 @@ def make_job(entry: SpecEntry, opts: BatchOptions, n_specs: int, workers: int) -
 # --------------------------------------------------------------------------------------
 # the batch
 # --------------------------------------------------------------------------------------
-def run_batch(paths: Sequence[Path | str], opts: BatchOptions | None = None) -> BatchResult:
+def run_batch(paths: Sequence[Path | str], opts: BatchOptions | None = None) -> BatchResult:  # noqa: C901 - the batch driver's event loop over specs and sub-domain jobs
     """Validate every spec, run the ones without a complete report, write the reports and
     ``summary.json`` into ``opts.out``; returns rows, exit code and reports."""
-    from lyapverify import __version__
     from lyapverify.distributed import make_pool, run_tasks
+    from lyapverify.version import __version__
 
     opts = opts or BatchOptions()
     t0 = time.perf_counter()

@@ -7,14 +7,13 @@ Exit codes (DESIGN.md): 0 verified/certified, 1 falsified, 2 bad input or usage,
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
-import time
 from pathlib import Path
 
-from lyapverify import __version__
 from lyapverify.errors import UserError
-from lyapverify.tasks import TASKS, RunContext, TaskResult
+from lyapverify.run import run_spec
+from lyapverify.tasks import TASKS, RunContext
+from lyapverify.version import __version__
 
 
 class _Parser(argparse.ArgumentParser):
@@ -66,31 +65,6 @@ def build_parser() -> argparse.ArgumentParser:
     batch = sub.add_parser("batch", help="run many specs on local workers or a Ray cluster")
     add_batch_arguments(batch)
     return p
-
-
-def _check_device(device: str) -> None:
-    if device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise UserError("--device cuda: no CUDA device is available on this machine")
-
-
-def run_spec(spec_path: Path, ctx: RunContext) -> tuple[dict, TaskResult]:
-    """Validate a spec, run its task and return (full report, runner result)."""
-    from lyapverify.report import build_report
-    from lyapverify.spec import load_spec
-
-    t0 = time.perf_counter()
-    if ctx.timeout is not None and not ctx.timeout > 0:
-        raise UserError(f"--timeout: must be positive, got {ctx.timeout}")
-    loaded = load_spec(spec_path)
-    _check_device(ctx.device)
-    module, name = TASKS[loaded.task].runner.split(":")
-    runner = getattr(importlib.import_module(module), name)
-    result: TaskResult = runner(loaded.model, ctx)
-    report = build_report(loaded.task, result.report, loaded.dump(), time.perf_counter() - t0)
-    return report, result
 
 
 def _cmd_run(args: argparse.Namespace) -> int:

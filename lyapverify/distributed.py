@@ -14,7 +14,7 @@ may add tasks. A task whose worker dies is re-queued (another worker takes it) u
 ``max_retries`` times, so no finished task is lost and no unfinished one is dropped.
 
 What a task *does* is :func:`execute` (in the worker): ``kind`` ``"spec"`` runs a whole
-job spec (:func:`lyapverify.cli.run_spec`); the ``"verify-*"`` kinds are the phases of one
+job spec (:func:`lyapverify.run.run_spec`); the ``"verify-*"`` kinds are the phases of one
 verify spec whose branch-and-bound sub-domains are spread over the workers
 (:mod:`lyapverify.batch`).
 """
@@ -91,7 +91,7 @@ def execute(task: Task, cache: dict) -> Any:
 def _execute_spec(p: dict[str, Any]) -> dict[str, Any]:
     from pathlib import Path
 
-    from lyapverify.cli import run_spec
+    from lyapverify.run import run_spec
     from lyapverify.tasks import RunContext
 
     ctx = RunContext(
@@ -680,7 +680,7 @@ def execute_verify_task(kind: str, p: dict[str, Any], cache: dict) -> dict[str, 
     - ``verify-prepare``: PGD before the search (as :mod:`lyapverify.verifier` does); the
       root boxes (X minus the origin box, rounded outward, presplit) as chunks.
     - ``verify-boxes``: :func:`bab_on_boxes` on the chunks for ``seconds``.
-    - ``verify-finish``: the merged verdict's report (:class:`lyapverify.verifier.VerifyResult`):
+    - ``verify-finish``: the merged verdict's report (:class:`lyapverify.finalize.VerifyResult`):
       the sampled float64 re-check of a proof, the Monte Carlo volume, the plot.
     """
     t0 = time.perf_counter()
@@ -698,14 +698,14 @@ def execute_verify_task(kind: str, p: dict[str, Any], cache: dict) -> dict[str, 
 
 
 def _prepare(ctx: dict[str, Any], rho: float, t0: float) -> dict[str, Any]:
+    from lyapverify.attack import falsify_before_search
     from lyapverify.bab import BaBState
-    from lyapverify.verifier import _pgd
 
     spec, problem, graph = ctx["spec"], ctx["problem"], ctx["graph"]
     v = spec.verifier
     t1 = time.perf_counter()
     pgd_kw = {"n_starts": int(v.pgd_starts), "steps": int(v.pgd_steps)}
-    cex, falsifier = _pgd(problem, ctx["pdev"], rho, ctx["seed"], pgd_kw)
+    cex, falsifier = falsify_before_search(problem, ctx["pdev"], rho, ctx["seed"], pgd_kw)
     pgd_s = time.perf_counter() - t1
     st = BaBState.initial(graph, ctx["config"])
     return {
@@ -720,105 +720,45 @@ def _prepare(ctx: dict[str, Any], rho: float, t0: float) -> dict[str, Any]:
 
 
 def _finish(ctx: dict[str, Any], rho: float, p: dict[str, Any]) -> dict[str, Any]:
-    """The report of the merged search (``p["merged"]``: status, counts, counterexample)."""
+    """The report of the merged search (``p["merged"]``: status, counts, counterexample), by
+    the one end-of-proof path of :mod:`lyapverify.finalize` (a worker's counterexample is
+    re-checked in float64 here first)."""
     from pathlib import Path
 
-    import torch
-
-    from lyapverify.attack import recheck_by_simulation
-    from lyapverify.verifier import VerifyResult, _precision, _statement, format_result
+    from lyapverify.finalize import finish_proof, format_result, result
 
     spec, problem, graph, cfg = ctx["spec"], ctx["problem"], ctx["graph"], ctx["config"]
     m = p["merged"]
-    status, cex = m["status"], m["counterexample"]
     timing = dict(m["timing"])
     notes = list(problem.notes)
-    if cex is not None:  # re-check once more, here, by plain float64 simulation
-        rc = recheck_by_simulation(
-            problem, torch.as_tensor([cex["x"]], dtype=torch.float64), rho=rho
-        )
-        if not bool(rc.confirmed[0]):
-            status, cex = "unknown", None
-            notes.append("a worker's counterexample did not re-check in float64; not reported")
-    sampled = None
-    if status == "verified" and int(spec.verifier.sample_check) > 0:
-        from lyapverify.bab import region_sample_check
-
-        t0 = time.perf_counter()
-        sampled = region_sample_check(problem, rho, int(spec.verifier.sample_check), ctx["seed"])
-        timing["sample_check_s"] = time.perf_counter() - t0
-        if sampled["violations"] > 0:
-            status, cex = "falsified", sampled["first"]
-            cex["found_by"] = "sampled re-check after the proof"
-            notes.append(
-                "BaB proved the float32 graph but float64 simulation found a violation; "
-                "reported falsified"
-            )
-    roa, artifacts = None, {}
-    art = Path(p["artifacts"]) if p.get("artifacts") else None
-    if p.get("onnx_path"):
-        artifacts["condition_onnx"] = str(p["onnx_path"])
-    if status == "verified":
-        from lyapverify.roa import plot_certified_set, roa_volume
-
-        t0 = time.perf_counter()
-        roa = roa_volume(
-            ctx["pdev"].lyapunov,
-            problem.lower,
-            problem.upper,
-            rho,
-            samples=int(spec.roa.samples),
-            trials=int(spec.roa.trials),
-            seed=ctx["seed"],
-            device=ctx["device"],
-        )
-        roa["set"] = f"{{x in X : V(x) <= {rho:.6g}}}"
-        timing["roa_s"] = time.perf_counter() - t0
-        if spec.roa.plot and problem.n == 2 and art is not None:
-            t0 = time.perf_counter()
-            png = plot_certified_set(
-                problem.lyapunov,
-                problem.lower,
-                problem.upper,
-                rho,
-                art / "certified_set.png",
-                closed_loop=problem.closed_loop(),
-                trajectories=int(spec.roa.trajectories),
-                origin_box=float(problem.origin_box),
-                state_names=problem.state_names(),
-                seed=ctx["seed"],
-            )
-            artifacts["certified_set_png"] = str(png)
-            timing["plot_s"] = time.perf_counter() - t0
+    end = finish_proof(
+        problem,
+        ctx["pdev"],
+        m["status"],
+        rho,
+        m["counterexample"],
+        sample_check=int(spec.verifier.sample_check),
+        roa_spec=spec.roa,
+        seed=ctx["seed"],
+        device=ctx["device"],
+        art=Path(p["artifacts"]) if p.get("artifacts") else None,
+        onnx_path=p.get("onnx_path"),
+        timing=timing,
+        notes=notes,
+        recheck_counterexample=True,
+    )
     bab = dict(m["bab"])
     bab.update({"method": cfg.method, "batch_size": cfg.batch_size})
-    res = VerifyResult(
-        status=status,
+    res = result(
+        problem,
+        graph,
+        cfg,
+        end,
         rho=rho,
-        condition={
-            "M": problem.M,
-            "sigma": list(problem.sigma),
-            "alpha": problem.alpha,
-            "origin_box": problem.origin_box,
-            "tolerance": problem.tolerance,
-        },
-        roa=roa,
         bab=bab,
         timing=timing,
-        counterexample=cex,
-        proven=_statement(problem, status, rho, cfg),
-        precision=_precision(cfg),
-        rho_search=None,
         falsifier=m.get("falsifier") or {},
-        sampled_check=sampled,
-        export={
-            "onnx": p.get("onnx_path"),
-            "sha256": graph.sha256,
-            "outputs": graph.K,
-            "check": graph.check,
-        },
-        problem=problem.describe(),
-        artifacts=artifacts,
         notes=notes,
+        onnx_path=p.get("onnx_path"),
     )
     return {"report": res.report(), "table": format_result(res)}

@@ -54,7 +54,7 @@ def graph_inputs(model: onnx.ModelProto) -> list[onnx.ValueInfoProto]:
     return [i for i in model.graph.input if i.name not in init]
 
 
-def _dims(vi: onnx.ValueInfoProto) -> list[int | str | None] | None:
+def declared_dims(vi: onnx.ValueInfoProto) -> list[int | str | None] | None:
     tt = vi.type.tensor_type
     if not tt.HasField("shape"):
         return None
@@ -93,7 +93,7 @@ def check_io(
             where=where,
         )
     for vi, want, label in zip(ins, input_dims, labels, strict=True):
-        dims = _dims(vi)
+        dims = declared_dims(vi)
         if dims is not None and (len(dims) != 2 or dims[1] not in (want, None)):
             raise ModelError(
                 f"{role} input {vi.name!r} ({label}) has shape {_fmt(dims)}, expected [B, {want}]",
@@ -104,7 +104,7 @@ def check_io(
         raise ModelError(
             f"{role} has {len(outs)} outputs, expected 1 of shape [B, {output_dim}]", where=where
         )
-    dims = _dims(outs[0])
+    dims = declared_dims(outs[0])
     if dims is not None and (len(dims) != 2 or dims[1] not in (output_dim, None)):
         raise ModelError(
             f"{role} output {outs[0].name!r} has shape {_fmt(dims)}, expected [B, {output_dim}]",

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from lyapverify import __version__
+from lyapverify.version import __version__
 
 # status -> process exit code (DESIGN.md): 0 the check the spec asks for passed, 1 falsified,
 # 3 unknown. A proof says verified or certified; rl-certify's sampled check without a proof

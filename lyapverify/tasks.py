@@ -1,6 +1,7 @@
 """The registry of job tasks: which spec model validates a task and which runner runs it.
 
-A runner is ``run(spec, ctx: RunContext) -> TaskResult``. Runners live in the module of
+A runner is ``run(spec, ctx: RunContext) -> TaskResult``; :func:`lyapverify.run.run_spec`
+validates a spec file and runs its task. Runners live in the module of
 their pipeline stage; the CLI and batch driver find them here by name, importing lazily
 so that validating a spec never imports torch-heavy code it does not need.
 """

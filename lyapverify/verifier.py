@@ -19,50 +19,22 @@ its checkpoint; an ``unknown`` run keeps it, so ``--resume --timeout LONGER`` go
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from lyapverify.attack import falsify_before_search
 from lyapverify.errors import UserError
+from lyapverify.finalize import VerifyResult, finish_proof, format_result, result
 
 CKPT_VERSION = 1
-
-
-@dataclass
-class VerifyResult:
-    """The verify report (the JSON keys of DESIGN.md plus details); ``report()`` -> dict."""
-
-    status: str
-    rho: float | None
-    condition: dict[str, Any]
-    roa: dict[str, Any] | None
-    bab: dict[str, Any]
-    timing: dict[str, float]
-    counterexample: dict[str, Any] | None
-    proven: str = ""
-    precision: dict[str, Any] = field(default_factory=dict)
-    rho_search: dict[str, Any] | None = None
-    falsifier: dict[str, Any] = field(default_factory=dict)
-    sampled_check: dict[str, Any] | None = None
-    export: dict[str, Any] = field(default_factory=dict)
-    problem: dict[str, Any] = field(default_factory=dict)
-    artifacts: dict[str, str] = field(default_factory=dict)
-    resumed: dict[str, Any] | None = None
-    notes: list[str] = field(default_factory=list)
-
-    def report(self) -> dict[str, Any]:
-        from lyapverify.report import jsonable
-
-        return jsonable(dataclasses.asdict(self))
 
 
 # --------------------------------------------------------------------------------------
@@ -301,7 +273,7 @@ def _check_graph(ck: dict[str, Any], path: Path, graph_sha: str) -> None:
 # --------------------------------------------------------------------------------------
 # the job
 # --------------------------------------------------------------------------------------
-def _verify_problem(
+def _verify_problem(  # noqa: C901 - the verify job's phases in order (export, resume, PGD, BaB or rho search)
     problem: Any,
     vspec: Any,
     roa_spec: Any,
@@ -395,7 +367,7 @@ def _verify_problem(
     t_bab = 0.0
     if rho is not None:
         t0 = time.perf_counter()
-        cex, falsifier = _pgd(problem, pdev, rho, seed, pgd_kw, deadline)
+        cex, falsifier = falsify_before_search(problem, pdev, rho, seed, pgd_kw, deadline)
         timing["pgd_s"] = time.perf_counter() - t0
         if cex is not None:
             status, final_rho, bres = "falsified", rho, None
@@ -433,62 +405,24 @@ def _verify_problem(
     timing["bab_s"] = t_bab
     timing["verify_s"] = time.perf_counter() - t_start
 
-    # -- sampled re-check of the verdict ------------------------------------------------------
-    sampled = None
-    if status == "verified" and int(vspec.sample_check) > 0:
-        from lyapverify.bab import region_sample_check
-
-        t0 = time.perf_counter()
-        sampled = region_sample_check(problem, final_rho, int(vspec.sample_check), seed)
-        timing["sample_check_s"] = time.perf_counter() - t0
-        if sampled["violations"] > 0:  # the float64 simulation disagrees: never say verified
-            status, cex = "falsified", sampled["first"]
-            cex["found_by"] = "sampled re-check after the proof"
-            notes.append(
-                "BaB proved the float32 graph but float64 simulation found a violation; "
-                "reported falsified"
-            )
-
-    # -- region of attraction ------------------------------------------------------------
-    roa = None
-    artifacts: dict[str, str] = {}
-    if onnx_path is not None:
-        artifacts["condition_onnx"] = str(onnx_path)
-    if status == "verified":
-        from lyapverify.roa import roa_volume
-
-        t0 = time.perf_counter()
-        roa = roa_volume(
-            pdev.lyapunov,
-            problem.lower,
-            problem.upper,
-            float(final_rho),
-            samples=int(roa_spec.samples),
-            trials=int(roa_spec.trials),
-            seed=seed,
-            device=dev,
-            progress=progress,
-        )
-        roa["set"] = f"{{x in X : V(x) <= {final_rho:.6g}}}"
-        timing["roa_s"] = time.perf_counter() - t0
-        if roa_spec.plot and problem.n == 2 and art is not None:
-            from lyapverify.roa import plot_certified_set
-
-            t0 = time.perf_counter()
-            png = plot_certified_set(
-                problem.lyapunov,
-                problem.lower,
-                problem.upper,
-                float(final_rho),
-                art / "certified_set.png",
-                closed_loop=problem.closed_loop(),
-                trajectories=int(roa_spec.trajectories),
-                origin_box=float(problem.origin_box),
-                state_names=problem.state_names(),
-                seed=seed,
-            )
-            artifacts["certified_set_png"] = str(png)
-            timing["plot_s"] = time.perf_counter() - t0
+    # -- the end of the proof: float64 re-checks, ROA (lyapverify.finalize) ------------------
+    end = finish_proof(
+        problem,
+        pdev,
+        status,
+        float(final_rho) if final_rho is not None else final_rho,
+        cex,
+        sample_check=int(vspec.sample_check),
+        roa_spec=roa_spec,
+        seed=seed,
+        device=dev,
+        art=art,
+        onnx_path=onnx_path,
+        timing=timing,
+        notes=notes,
+        progress=progress,
+    )
+    status, cex, artifacts = end["status"], end["counterexample"], end["artifacts"]
 
     # -- checkpoint housekeeping ----------------------------------------------------------
     if ckpt_path is not None:
@@ -526,65 +460,21 @@ def _verify_problem(
     if state is not None:
         bab_report["open_boxes"] = state.open_count()
         bab_report["leaves"] = state.leaf_count()
-    condition = {
-        "M": problem.M,
-        "sigma": list(problem.sigma),
-        "alpha": problem.alpha,
-        "origin_box": problem.origin_box,
-        "tolerance": problem.tolerance,
-    }
-    precision = _precision(cfg)
     timing["verify_total_s"] = time.perf_counter() - t_start
-    return VerifyResult(
-        status=status,
+    return result(
+        problem,
+        graph,
+        cfg,
+        end,
         rho=final_rho,
-        condition=condition,
-        roa=roa,
         bab=bab_report,
         timing=timing,
-        counterexample=cex,
-        proven=_statement(problem, status, final_rho, cfg),
-        precision=precision,
-        rho_search=rho_search,
         falsifier=falsifier,
-        sampled_check=sampled,
-        export={
-            "onnx": str(onnx_path) if onnx_path else None,
-            "sha256": graph.sha256,
-            "outputs": graph.K,
-            "check": graph.check,
-        },
-        problem=problem.describe(),
-        artifacts=artifacts,
-        resumed=resumed,
         notes=notes,
+        onnx_path=onnx_path,
+        rho_search=rho_search,
+        resumed=resumed,
     )
-
-
-def _pgd(problem, pdev, rho, seed, pgd_kw, deadline=None):
-    """PGD before the search: the worst float64-confirmed counterexample, or None.
-    ``deadline`` (``time.perf_counter()``) cuts the search short, keeping what it found."""
-    from lyapverify.attack import find_counterexamples, recheck_by_simulation
-
-    ce = find_counterexamples(pdev, rho=rho, seed=seed, deadline=deadline, **pgd_kw)
-    info = {
-        "starts": ce.n_starts,
-        "steps": ce.steps,
-        "best_violation": ce.best_violation,
-        "candidates": len(ce),
-        "seconds": ce.seconds,
-    }
-    if ce.extra.get("stopped"):
-        info["stopped"] = ce.extra["stopped"]
-    if len(ce) == 0:
-        return None, info
-    rc = recheck_by_simulation(problem, ce.x[:256], rho=rho)
-    first = rc.first()
-    if first is not None:
-        first["found_by"] = "PGD before the search"
-        first["rho"] = float(rho)
-    info["confirmed"] = int(rc.confirmed.sum())
-    return first, info
 
 
 def _level_range(graph, cfg) -> tuple[float, float]:
@@ -728,134 +618,3 @@ def _search_rho(
 # --------------------------------------------------------------------------------------
 # what was proven, and the terminal table
 # --------------------------------------------------------------------------------------
-def _precision(cfg: Any) -> dict[str, Any]:
-    """The report's ``precision`` block: how the bounds and the counterexamples were computed."""
-    return {
-        "bounds": cfg.dtype,
-        "float64_recheck": cfg.dtype == "float32",
-        "fp32_margin": cfg.fp32_margin,
-        "fp64_margin": cfg.fp64_margin,
-        "counterexamples": "float64 plain simulation",
-        "graph_weights": "float32 (the exported ONNX)",
-    }
-
-
-def _statement(problem: Any, status: str, rho: float | None, cfg: Any) -> str:
-    lo = [round(float(v), 12) for v in problem.lower.tolist()]
-    up = [round(float(v), 12) for v in problem.upper.tolist()]
-    h = float(problem.origin_box)
-    region = f"x in [{lo}, {up}]" + (f" with max_i |x_i - x*_i| >= {h:g}" if h > 0 else "")
-    cond = (
-        f"V(x) >= {rho:.9g}, or (-F(x) >= {-problem.tolerance if problem.tolerance else 0:g} "
-        f"and x_{{k+1..k+{problem.M}}} in X{f' +- {problem.tolerance:g}' if problem.tolerance else ''})"
-        if rho is not None
-        else "eq:verifier_condition"
-    )
-    prec = (
-        "bounds in float32, leaves with a small margin re-bounded in float64"
-        if cfg.dtype == "float32"
-        else "bounds in float64"
-    )
-    if status == "verified":
-        return (
-            f"for every {region}: {cond} (eq:verifier_condition, M={problem.M}, "
-            f"sigma={list(problem.sigma)}, alpha={problem.alpha:g}); proven for the exported graph "
-            f"condition.onnx (float32 weights, real arithmetic); {prec}"
-            + (
-                f"; the open box max_i |x_i - x*_i| < {h:g} is excluded, not proven"
-                if h > 0
-                else ""
-            )
-        )
-    if status == "falsified":
-        return f"eq:verifier_condition fails at a float64-confirmed point of {region}"
-    return f"undecided: part of {region} is neither proven nor falsified"
-
-
-def _volume_units(res: VerifyResult) -> str:
-    """``[theta]·[theta_dot]``: the unit of a volume of X, the product of the states' units."""
-    names = (res.problem.get("system") or {}).get("state_names") or []
-    return "·".join(f"[{n}]" for n in names) if names else "the product of the state units"
-
-
-def _bracket_row(rs: dict[str, Any]) -> str:
-    """The rho bracket of ``rho: auto`` with what each end is: proven or not (the lower end),
-    falsified or undecided (the upper end)."""
-    from lyapverify.report import exact
-
-    lo, hi = rs["bracket"]
-    if rs.get("proven") is not None:
-        low = "lower end proven"
-    else:
-        low = "lower end not proven (the least V on X minus the origin box)"
-    if hi is None or not math.isfinite(hi):
-        high = "no upper end (the top level of V on X was proven)"
-    elif rs.get("falsified") is not None and hi == rs["falsified"]:
-        high = "upper end falsified (a float64-confirmed counterexample has V equal to it)"
-    else:
-        high = "upper end undecided (neither proven nor falsified)"
-    return f"[{exact(lo)}, {exact(hi)}]: {low}, {high}"
-
-
-def _volume_rows(res: VerifyResult) -> list[list[Any]]:
-    """The proven volume of BaB and the Monte Carlo volume of {V <= rho} ∩ X."""
-    rows: list[list[Any]] = []
-    b = res.bab
-    if b.get("region_volume"):
-        frac = b["proven_volume"] / b["region_volume"]
-        rows.append(
-            [
-                "proven volume of X minus the origin box",
-                f"{b['proven_volume']:.6g} of {b['region_volume']:.6g} ({100 * frac:.2f}%)",
-            ]
-        )
-    if b.get("undecided_volume"):
-        rows.append(["undecided volume", f"{b['undecided_volume']:.6g}"])
-    if res.roa:
-        r = res.roa
-        rows.append(
-            [
-                "ROA volume of {V <= rho} ∩ X",
-                f"{r['volume']:.6g} +- {r['std']:.3g} of |X| = {r['domain_volume']:.6g} "
-                f"({100 * r['fraction']:.2f}% of X; Monte Carlo mean +- std of "
-                f"{r['trials']} trials x {r['samples']} samples)",
-            ]
-        )
-    if rows:
-        rows.append(["volume units", _volume_units(res)])
-    return rows
-
-
-def format_result(res: VerifyResult) -> str:
-    """The terminal table of a verify job: rho at full precision (``repr``), the volumes
-    with what they measure and their units, and the rho bracket of ``rho: auto``."""
-    from lyapverify.report import exact, format_table
-
-    c = res.condition
-    rows: list[list[Any]] = [
-        ["status", res.status],
-        ["rho", exact(res.rho)],
-        ["condition", f"M={c['M']}, sigma={c['sigma']}, alpha={c['alpha']:g}"],
-        ["origin box (excluded)", f"max|x - x*| < {c['origin_box']:g}"],
-        ["tolerance", f"{c['tolerance']:g}"],
-    ]
-    b = res.bab
-    rows.extend(_volume_rows(res))
-    rows.append(["BaB", f"{b['domains']} domains, {b['iterations']} iterations, {b['method']}"])
-    if res.rho_search:
-        rows.append(["rho bracket", _bracket_row(res.rho_search)])
-    if res.counterexample:
-        ce = res.counterexample
-        rows.append(["counterexample", f"x = {[round(v, 6) for v in ce['x']]}"])
-        rows.append(["reason", ce.get("reason", "")])
-    rows.append(["precision", res.precision.get("bounds", "")])
-    rows.append(
-        [
-            "time",
-            f"{res.timing.get('verify_s', 0.0):.2f} s verify"
-            + (f", {res.timing['roa_s']:.2f} s ROA" if "roa_s" in res.timing else ""),
-        ]
-    )
-    for k, v in res.artifacts.items():
-        rows.append([k, v])
-    return format_table(rows, ["verify", ""])

@@ -14,7 +14,6 @@ from batch_specs import lqr_spec, verify_spec
 
 from lyapverify import distributed
 from lyapverify.batch import BatchOptions, run_batch
-from lyapverify.cli import run_spec
 from lyapverify.distributed import (
     Event,
     Outcome,
@@ -26,6 +25,7 @@ from lyapverify.distributed import (
     chunk_volume,
     split_chunk,
 )
+from lyapverify.run import run_spec
 from lyapverify.tasks import RunContext
 
 

@@ -46,11 +46,11 @@ from lyapverify.report import format_table, jsonable
 from lyapverify.roa import roa_volume
 from lyapverify.spec.synthesize import SECTION6_SIGMA
 from lyapverify.synthesis.models import clean_level, lqr_gain
-from lyapverify.synthesis.runner import (
-    _fmt,
-    _run_verifier,
+from lyapverify.synthesis.output import (
     export_models,
     install,
+    level_text,
+    run_verifier,
     verify_spec_text,
 )
 from lyapverify.synthesis.volume_pgd import (
@@ -371,9 +371,9 @@ def prove(spec: Any, pair: SimpleNamespace, stage_dir: Path, ctx: RunContext):
     vspec = stage_dir / "verify.yaml"
     tries = []
     for rho in spec.volume_pgd.levels:
-        r = float(_fmt(rho))
+        r = float(level_text(rho))
         vspec.write_text(verify_spec_text(spec, stage_dir, vspec, r))
-        res = _run_verifier(vspec, ctx, time.monotonic())
+        res = run_verifier(vspec, ctx, time.monotonic())
         tries.append({**res, "tried_rho": r})
         if res.get("status") == "verified":
             return r, vspec, checks, tries

@@ -22,9 +22,9 @@ import torch
 
 from lyapverify.errors import ModelError
 from lyapverify.onnx_io import (
-    _dims,
     check_finite_weights,
     check_io,
+    declared_dims,
     graph_inputs,
     probe,
     read_onnx,
@@ -59,7 +59,7 @@ class OnnxPlant(System):
             raise ModelError(
                 f"plant has {len(ins)} inputs, expected 2 (x [B, n], u [B, m])", where=where
             )
-        declared = [_dims(i) for i in ins]
+        declared = [declared_dims(i) for i in ins]
         n = len(x_eq) if x_eq is not None else _declared_width(declared[0])
         m = len(u_eq) if u_eq is not None else _declared_width(declared[1])
         if n is None or m is None:
