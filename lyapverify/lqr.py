@@ -1,4 +1,4 @@
-r"""Discounted LQR: the exact stability threshold gamma*, Theorem 3.1, Theorem 4.3 as
+r"""Discounted LQR: the exact stability threshold gamma*, Theorem 3.2, Theorem 4.4 as
 printed, and sound multi-step certificates (paper §3-4, Appendix C).
 
 Notation: ``x_{k+1} = A x_k + B u_k``, ``l(x, u) = x'Qx + u'Ru``, ``Q >= 0``, ``R > 0``,
@@ -23,7 +23,7 @@ plant is ``F_gamma = A + B K_gamma`` (eq:linear_lqr_closed_loop); the stabilizin
 only guarantees ``rho(F_gamma) < 1/sqrt(gamma)``, which is why gamma* > 0 can happen.
 Erratum: eq:discounted_are as printed, ``P = A'(P - PB(gamma B'PB + R)^{-1}B'P)A + Q`` with
 ``K = -(gamma B'PB + R)^{-1} B'PA``, agrees with the above only at gamma = 1; it does not
-reproduce the paper's own Example 3.2 gain ``K_gamma = -2(1 + 2(5g - 1 +
+reproduce the paper's own Example 3.3 gain ``K_gamma = -2(1 + 2(5g - 1 +
 sqrt((5g-1)^2 + 4g))^{-1})^{-1}``, which ours does (tests pin both facts). At gamma -> 0,
 ``P_0 = Q``, ``K_0 = 0``, ``F_0 = A``.
 
@@ -37,7 +37,7 @@ when there is more than one, or an unstable grid point above a stable one) inste
 assuming it away. Scalar example 3.2: F_gamma = 2/(1 + p), p = gamma P_gamma, p = 1 at
 gamma = 1/3, so gamma* = 1/3.
 
-3. Theorem 3.1 (one step, eq:lmi_1step) and why ``varpi = 1``
+3. Theorem 3.2 (one step, eq:lmi_1step) and why ``varpi = 1``
 --------------------------------------------------------------
 The LMIs are homogeneous of degree one in ``(S_0, S_1, varpi, alpha)`` and the bound
 ``varpi/(varpi + alpha)`` depends on ``alpha/varpi`` only, so ``varpi = 1`` loses nothing;
@@ -47,7 +47,7 @@ infimum ("gamma > b"). Data are scaled by ``||P||`` for the solver. Scalar examp
 optimum is ``S_0 -> 0``, ``S_1 = Q``, ``alpha = 1/P = 1/(2 + sqrt 5)``, bound
 ``(2 + sqrt 5)/(3 + sqrt 5) = 0.809017``.
 
-4. Theorem 4.3 as printed is not sound
+4. Theorem 4.4 as printed is not sound
 --------------------------------------
 ``published_gamma_bound`` solves eq:multi_step_lmi_conditions verbatim (PSD constraints):
 maximise ``s`` with ``M(varpi + alpha_1) >= sigma_1 varpi s`` and ``M alpha_i >= sigma_i
@@ -82,9 +82,9 @@ for gamma <= 1). **Proposition.** If ``sigma_i > 0`` for some ``i >= 2`` this bo
 *Proof.* The top-left block of the i-th LMI gives ``S_i <= varpi w_i Q - w_i A'S_0A <=
 varpi w_i Q``, and ``Q <= P`` because ``P = Q + F'PF + K'RK``. So ``alpha_i P <= S_i <=
 varpi w_i P`` forces ``alpha_i <= varpi w_i`` and ``w_i varpi/alpha_i >= 1``. If instead
-``sigma = (sigma_1, 0, ..., 0)``, ``sigma_1 >= M``, the LMIs are Theorem 3.1's scaled by
+``sigma = (sigma_1, 0, ..., 0)``, ``sigma_1 >= M``, the LMIs are Theorem 3.2's scaled by
 ``sigma_1/M >= 1``, which is never better than ``sigma_1 = M``. So the corrected per-step
-theorem never improves on Theorem 3.1. It is reported for the record.
+theorem never improves on Theorem 3.2. It is reported for the record.
 
 6. The sound multi-step theorem (``sound_gamma_bound``): telescoped LMIs
 ------------------------------------------------------------------------
@@ -98,7 +98,7 @@ gamma^{-(i-j)}``,
 For gamma in (0, 1]: ``a(gamma) >= sum(sigma)/M >= 1`` (so ``V_gamma <= x'Px`` applies
 with a non-negative coefficient, no sign case) and ``b_j(gamma) >= c_j := (1/M)
 sum_{i>j} sigma_i``. Stack ``z = [x_0; u_0; ...; u_{M-1}]``, ``x_i = Phi_i z``,
-``u_j = E_j z``. **Theorem (corrected 4.3).** If ``S_0 >= 0``, ``S_1 >= alpha P``,
+``u_j = E_j z``. **Theorem (corrected 4.4).** If ``S_0 >= 0``, ``S_1 >= alpha P``,
 ``alpha >= 0``, ``varpi > 0`` satisfy the single LMI
 
     (1/M) sum_i sigma_i Phi_i'S_0 Phi_i - Phi_0'(S_0 - S_1)Phi_0
@@ -111,9 +111,9 @@ sum_{i>j} sigma_i``. Stack ``z = [x_0; u_0; ...; u_{M-1}]``, ``x_i = Phi_i z``,
 at ``z``, divided by varpi) to the identity above,
 ``(1/M) sum sigma_i Y(x_i) - Y(x_0) <= (a - 1)x_0'Px_0 - x_0'S_1x_0/varpi
 - sum_j (b_j - c_j) l_j <= (a - 1 - alpha/varpi) x_0'Px_0 - x_0'(S_1 - alpha P)x_0/varpi``,
-negative for ``x_0 != 0`` (strictness as for Theorem 3.1 with S_1 > 0).
+negative for ``x_0 != 0`` (strictness as for Theorem 3.2 with S_1 > 0).
 For M = 1 it is eq:lmi_1step exactly (``a = 1/gamma``, ``b = varpi/(varpi + alpha)``), so
-it generalises Theorem 3.1. So does ``sigma = (M, 0, ..., 0)`` (sum M): then ``c = (1, 0,
+it generalises Theorem 3.2. So does ``sigma = (M, 0, ..., 0)`` (sum M): then ``c = (1, 0,
 ...)``, the LMI is eq:lmi_1step in ``[x_0; u_0]`` and zero elsewhere, ``a(g) = 1/g``, and
 the closed-loop check has the same weights ``(1, 0, ...)``. ``sigma: search`` reports the
 better (checked) of its sigma and this one, whose certificate is the one-step one, so it
@@ -799,7 +799,7 @@ class LMIBank:
         Iu = np.hstack([np.zeros((m, n)), np.eye(m)])
         return AB, Ix, Iu
 
-    # -- printed Theorem 4.3 (and 3.1 at M = 1) -------------------------------------------
+    # -- printed Theorem 4.4 (and 3.2 at M = 1) -------------------------------------------
     def _build_published(self, M: int, elementwise: bool) -> tuple[Any, dict[str, Any]]:
         import cvxpy as cp
 
@@ -831,7 +831,7 @@ class LMIBank:
     def published(
         self, sigma: Sequence[float], mode: str = "published", fallback: bool = True
     ) -> LMIResult:
-        """Theorem 4.3 exactly as printed: ``mode="published"`` (PSD constraints) or
+        """Theorem 4.4 exactly as printed: ``mode="published"`` (PSD constraints) or
         ``"published-elementwise"`` (entrywise constraints, as the authors' code).
         ``fallback``: try the other solvers of ``order`` when the first fails."""
         if mode not in ("published", "published-elementwise"):
@@ -845,7 +845,7 @@ class LMIBank:
         # entrywise constraints can be infeasible (e.g. Q with a negative entry): then the
         # elementwise reading certifies nothing; the PSD problems are feasible at S = 0.
         ew = mode == "published-elementwise"
-        info = self._solve(prob, f"Theorem 4.3 LMIs ({mode}, M={M})", ew, fallback)
+        info = self._solve(prob, f"Theorem 4.4 LMIs ({mode}, M={M})", ew, fallback)
         if info.status.startswith("infeasible"):
             return LMIResult(
                 None, None, None, info.status, solver=info.solver, failures=info.failures
@@ -891,7 +891,7 @@ class LMIBank:
         return cp.Problem(cp.Maximize(s), cons), {"w": w, "S0": S[0], "alpha": alpha, "s": s}
 
     def corrected_per_step(self, sigma: Sequence[float], fallback: bool = True) -> LMIResult:
-        """Section 5: Theorem 4.3 with defects (a)-(c) fixed in its per-step structure."""
+        """Section 5: Theorem 4.4 with defects (a)-(c) fixed in its per-step structure."""
         M = len(sigma)
         key = ("per-step", M)
         if key not in self._problems:
@@ -941,7 +941,7 @@ class LMIBank:
         return cp.Problem(cp.Maximize(alpha), cons), {"w": w, "c": c, "S0": S0, "alpha": alpha}
 
     def sound(self, sigma: Sequence[float], fallback: bool = True) -> LMIResult:
-        """Section 6: the telescoped multi-step LMI; ``M = 1`` is Theorem 3.1, and so is
+        """Section 6: the telescoped multi-step LMI; ``M = 1`` is Theorem 3.2, and so is
         ``sigma = (M, 0, ..., 0)`` (``c = (1, 0, ...)``: only the ``[x_0; u_0]`` block is
         non-zero, and it is eq:lmi_1step; ``a(g) = 1/g``)."""
         M = len(sigma)
@@ -1122,14 +1122,14 @@ def search_sigma(
 
 METHODS = {
     "gamma_star": "exact threshold: inf of the gamma-interval ending at 1 with rho(F_gamma) < 1",
-    "one_step.gamma_bound": "Theorem 3.1 (eq:lmi_1step), PSD constraints, checked on the closed loop",
-    "published_gamma_bound": "Theorem 4.3 exactly as printed, PSD constraints (NOT sound in general)",
-    "published_elementwise_gamma_bound": "Theorem 4.3 as printed with entrywise constraints "
+    "one_step.gamma_bound": "Theorem 3.2 (eq:lmi_1step), PSD constraints, checked on the closed loop",
+    "published_gamma_bound": "Theorem 4.4 exactly as printed, PSD constraints (NOT sound in general)",
+    "published_elementwise_gamma_bound": "Theorem 4.4 as printed with entrywise constraints "
     "(the authors' code; reproduces the published curve)",
     "published_sound": "published bound >= gamma_star and its certificate passes the closed-loop check",
-    "sound_gamma_bound": "corrected Theorem 4.3 (telescoped gamma-free LMI, lyapverify.lqr "
+    "sound_gamma_bound": "corrected Theorem 4.4 (telescoped gamma-free LMI, lyapverify.lqr "
     "section 6), checked on the closed loop; null = certifies nothing",
-    "corrected_per_step_gamma_bound": "Theorem 4.3 with its defects fixed in its per-step "
+    "corrected_per_step_gamma_bound": "Theorem 4.4 with its defects fixed in its per-step "
     "structure; provably never better than M=1 (section 5)",
     "value_function_gamma_bound": "J_gamma alone as generalized Lyapunov function, checked per "
     "gamma on the exact closed loop (scan + bisection)",
@@ -1292,7 +1292,7 @@ class _Runner:
     def _published_entry(
         self, out: dict[str, Any], sigma: list[float], log: _SolverLog
     ) -> list[LMIResult | None]:
-        """Printed Theorem 4.3 (PSD and entrywise), its soundness against gamma* and the
+        """Printed Theorem 4.4 (PSD and entrywise), its soundness against gamma* and the
         closed-loop check. Null fields (and an error) when no solver solved it."""
         pub = log.attempt("published", self.bank.published, sigma)
         ew = log.attempt(
@@ -1321,9 +1321,9 @@ class _Runner:
         self, out: dict[str, Any], sigma: list[float], search: bool, log: _SolverLog
     ) -> LMIResult | None:
         """Section 6 for one entry. With ``sigma: search`` the better checked bound of the
-        searched sigma and ``(M, 0, ..., 0)`` is reported; the latter is Theorem 3.1
+        searched sigma and ``(M, 0, ..., 0)`` is reported; the latter is Theorem 3.2
         (``LMIBank.sound``), so its certificate is the one-step one, re-checked with these
-        weights: a searched bound is never worse than Theorem 3.1."""
+        weights: a searched bound is never worse than Theorem 3.2."""
         M = len(sigma)
         res = log.attempt("sound", self.bank.sound, sigma, fatal=not search)
         bound, chk = self._checked_or_missing(res, sigma)
@@ -1337,7 +1337,7 @@ class _Runner:
                     log.count_search("sound", "unsolved")
                 sigma, res, bound, chk, source = e1, one, b1, chk1, "theorem_3_1"
                 log.use("sound", one)
-        if res is None and search:  # the searched sigma unsolved, Theorem 3.1 no better
+        if res is None and search:  # the searched sigma unsolved, Theorem 3.2 no better
             log.errors.append(f"sound: {log.reason('sound')}")
         out["sigma"] = sigma
         out["sigma_source"] = source
@@ -1471,7 +1471,7 @@ def format_report_table(rep: dict[str, Any]) -> str:
     star = rep.get("gamma_star")
     rows: list[list[Any]] = [
         ["-", "gamma* (exact closed loop)", "", _fmt(star), _star_note(rep)],
-        ["1", "Theorem 3.1 (LMI)", "(1)", _fmt(one.get("gamma_bound")), _chk(one.get("check"))],
+        ["1", "Theorem 3.2 (LMI)", "(1)", _fmt(one.get("gamma_bound")), _chk(one.get("check"))],
         [
             "1",
             "value function only",
@@ -1492,7 +1492,7 @@ def format_report_table(rep: dict[str, Any]) -> str:
             pub_note = "UNSOUND: check failed"
         sound_note = _chk(e.get("sound_check"))
         if e.get("sigma_source") == "theorem_3_1":
-            sound_note = "sigma = (M, 0, ...): Theorem 3.1; " + sound_note
+            sound_note = "sigma = (M, 0, ...): Theorem 3.2; " + sound_note
         rows += [
             [
                 M,
@@ -1510,7 +1510,7 @@ def format_report_table(rep: dict[str, Any]) -> str:
             ],
             [
                 M,
-                "sound (corrected 4.3)" + mode,
+                "sound (corrected 4.4)" + mode,
                 _fmt_sigma(e.get("sigma")),
                 _fmt(e.get("sound_gamma_bound")),
                 (_unsolved(e, "sound") or sound_note) + _fallback_note(e, "sound"),

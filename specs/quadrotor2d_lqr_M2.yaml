@@ -1,7 +1,9 @@
-# 2D quadrotor, LQR reference pair (M = 2): saturated linear feedback and V = x^T P x
-# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).
-# Written by `python tools/make_quadrotor2d_lqr.py`; proven with the exact-V bounds
-# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).
+# Reference pair on the paper's quadrotor plant (Appendix F: dt 0.05, explicit Euler): proves the
+# saturated linear feedback u = clamp(u* - K x, 0, 2.5 u*) and V = x^T P x (the LQR start pair of
+# specs/synthesize_quadrotor2d_M1.yaml, seed 0) with the M = 2 condition, sigma = (0.4, 1.6).
+# `lyapverify run specs/quadrotor2d_lqr_M2.yaml`: verified at rho 14.64, 5.34 +- 0.15 of 2714, with
+# the exact-V bounds (verifier.quadratic: auto; docs/results.md). Written by
+# `python tools/make_quadrotor2d_lqr.py`.
 task: verify
 system: {name: quadrotor2d}
 controller: {type: linear, K: [[-0.13186223860305435, 1.847178200590111, 0.91901278763512706, -0.22008219956419808, 1.9965828711983487, 0.19256641881286199], [0.13258602147098103, 1.7343169124757831, -0.88693193133017523, 0.21224287106823028, 2.0023933666133065, -0.19534405391753612]]}

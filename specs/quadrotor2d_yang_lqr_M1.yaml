@@ -1,10 +1,10 @@
-# 2D quadrotor, LQR reference pair (M = 1): saturated linear feedback and V = x^T P x
-# from the LQR initialisation of synthesize_quadrotor2d_M1.yaml (seed 0).
-# Written by `python tools/make_quadrotor2d_lqr.py --plant yang`; proven with the exact-V bounds
-# (verifier.quadratic: auto, docs/verify.md). Not the paper's trained pair (docs/synthesis.md).
-# Plant: Yang et al.'s benchmark quadrotor (dt 0.01, midpoint positions). Stop 24: `rho: auto` verified
-# 73.9 (bracket [73.9043, 74.4862], 80.6 s, 1.15 M domains, ROA 9.60 +- 0.17 of 2714); the --lqr-spec of
-# tools/train_quadrotor2d.py for the rows specs/quadrotor2d_M<M>.yaml.
+# Reference pair on Yang et al.'s benchmark quadrotor plant (dt 0.01, midpoint positions; the
+# paper's Appendix F states dt 0.05, explicit Euler): proves the saturated linear feedback
+# u = clamp(u* - K x, 0, 2.5 u*) and V = x^T P x with the M = 1 condition, sigma = (1).
+# `lyapverify run specs/quadrotor2d_yang_lqr_M1.yaml`: verified at rho 73.9 (`rho: auto` bracket
+# [73.9043, 74.4862]), 9.60 +- 0.17 of 2714, 81 s, 1.15 M domains (docs/results.md). The start pair
+# of specs/synthesize_quadrotor2d_yang_M{1,2,3}.yaml; written by
+# `python tools/make_quadrotor2d_lqr.py --plant yang`.
 task: verify
 system: {name: quadrotor2d, params: {dt: 0.01, position_integration: midpoint}}
 controller: {type: linear, K: [[-0.8214155063685955, 2.1755949514023243, 3.3651879343978788, -0.97975268439830909, 2.4257332617572365, 0.62196266191306671], [0.77378199002213344, 2.3395983162640892, -3.4685383075488527, 0.96076228423204291, 2.097772547369475, -0.76588479189933723]]}

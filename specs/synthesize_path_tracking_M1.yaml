@@ -1,8 +1,11 @@
-# Joint synthesis (paper §6) of the path-tracking controller (4 layers of width 8, LeakyReLU,
-# |u| <= 0.84; Appendix F dynamics, curvature_form paper) and a quadratic Lyapunov function
-# with the M = 1 condition, sigma = (1.0), by certified training on CROWN bounds of
-# the unrolled condition. `lyapverify run specs/synthesize_path_tracking_M1.yaml` trains,
-# verifies and writes models/path_tracking_M1/ and specs/path_tracking_M1.yaml.
+# Joint synthesis (paper §6) on path tracking (Appendix F dynamics): controller 4 x 8 LeakyReLU
+# (|u| <= 0.84) and quadratic V, for the M = 1 condition, sigma = (1), by certified training on
+# CROWN bounds of the unrolled condition (train.method certified; docs/synthesis.md).
+# `lyapverify run specs/synthesize_path_tracking_M1.yaml` trains, proves the pair with the verifier
+# and writes it with its verify spec into output.dir, lyapverify_out/path_tracking_M1/ (a fresh
+# folder; `--force` replaces its files, `--resume` continues a run). At seed 0 this spec trained the
+# shipped pair models/path_tracking_M1/ (rho 0.399798, 25.10 +- 0.02 of 36;
+# specs/path_tracking_M1.yaml, models/path_tracking_M1/meta.json).
 task: synthesize
 system: {name: path_tracking}
 condition: {M: 1, sigma: [1.0], alpha: 0.001, origin_box: 0.01, tolerance: 0.0}
@@ -25,6 +28,6 @@ loop: {rounds: 6}
 certify: {backend: auto, time_limit: 300}
 verifier: {method: crown, timeout: 900}
 roa: {samples: 1000000, trials: 10}
-output: {dir: ../models/path_tracking_M1, verify_spec: path_tracking_M1.yaml}
+output: {dir: ../lyapverify_out/path_tracking_M1, verify_spec: ../lyapverify_out/path_tracking_M1/verify.yaml}
 seed: 0
 dtype: float64

@@ -1,9 +1,11 @@
-# Joint synthesis (paper §6) of the inverted pendulum's controller (4 layers of width 8,
-# LeakyReLU, |u| <= 6) and neural Lyapunov function (Yang et al.'s form, phi [16, 16, 8])
-# with the M = 2 condition, sigma = (0.4, 1.6), by certified training on CROWN bounds of
-# the unrolled condition. `lyapverify run specs/synthesize_pendulum_M2.yaml` trains, verifies
-# and writes models/pendulum_M2/ and specs/pendulum_M2.yaml (unless the models there certify
-# a larger region).
+# Joint synthesis (paper §6) on the inverted pendulum: controller 4 x 8 LeakyReLU (|u| <= 6) and
+# neural V (phi [16, 16, 8]), for the M = 2 condition, sigma = (0.4, 1.6), by certified training on
+# CROWN bounds of the unrolled condition (train.method certified; docs/synthesis.md).
+# `lyapverify run specs/synthesize_pendulum_M2.yaml` trains, proves the pair with the verifier and
+# writes it with its verify spec into output.dir, lyapverify_out/pendulum_M2/ (a fresh folder;
+# `--force` replaces its files, `--resume` continues a run). At seed 0 this spec trained the shipped
+# pair models/pendulum_M2/ (rho 0.987598, 541.12 +- 0.16 of 576; specs/pendulum_M2.yaml,
+# models/pendulum_M2/meta.json).
 task: synthesize
 system: {name: pendulum}
 condition: {M: 2, sigma: [0.4, 1.6], alpha: 0.001, origin_box: 0.012, tolerance: 0.0}
@@ -26,6 +28,6 @@ loop: {rounds: 6}
 certify: {backend: auto, time_limit: 300}
 verifier: {method: crown, timeout: 900}
 roa: {samples: 1000000, trials: 10}
-output: {dir: ../models/pendulum_M2, verify_spec: pendulum_M2.yaml}
+output: {dir: ../lyapverify_out/pendulum_M2, verify_spec: ../lyapverify_out/pendulum_M2/verify.yaml}
 seed: 0
 dtype: float64

@@ -1,4 +1,4 @@
-"""The lqr task (paper §3-4): discounted ARE, gamma*, Theorem 3.1, Theorem 4.3 as printed
+"""The lqr task (paper §3-4): discounted ARE, gamma*, Theorem 3.2, Theorem 4.4 as printed
 (and why it is unsound), the sound multi-step certificate, the value-function bound."""
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from lyapverify.spec import validate_spec
 from lyapverify.tasks import RunContext
 
 REPO = Path(__file__).resolve().parents[1]
-PHI = (2 + math.sqrt(5)) / (3 + math.sqrt(5))  # 0.809017: Theorem 3.1 on Example 3.2
+PHI = (2 + math.sqrt(5)) / (3 + math.sqrt(5))  # 0.809017: Theorem 3.2 on Example 3.3
 
 
 def scalar() -> LQRSystemData:
@@ -74,7 +74,7 @@ def run_spec_dict(data: dict, tmp_path: Path | None = None, **ctx_kw):
 
 
 def example_gain(g: float) -> float:
-    """Example 3.2's closed-form K_gamma (as printed in the paper)."""
+    """Example 3.3's closed-form K_gamma (as printed in the paper)."""
     return -2.0 / (1.0 + 2.0 / (5 * g - 1 + math.sqrt((5 * g - 1) ** 2 + 4 * g)))
 
 
@@ -86,7 +86,7 @@ def test_dlqr_matches_example_3_2_gain(g):
 
 def test_printed_are_form_disagrees_with_the_example():
     """eq:discounted_are as printed (P = A'(P - PB(gB'PB+R)^-1 B'P)A + Q) is not the ARE
-    behind the paper's own Example 3.2 except at gamma = 1 (erratum, see lqr docstring)."""
+    behind the paper's own Example 3.3 except at gamma = 1 (erratum, see lqr docstring)."""
     g = 0.5
 
     def printed(p):
@@ -184,14 +184,14 @@ def test_scan_threshold_fails_at_one():
     assert thr.value is None and not thr.monotone and not thr.holds_at_one
 
 
-# -- Theorem 3.1 and Theorem 4.3 as printed --------------------------------------------------
+# -- Theorem 3.2 and Theorem 4.4 as printed --------------------------------------------------
 
 
 def test_one_step_theorem_3_1_scalar(sc):
     _, cache, bank = sc
     res = bank.sound([1.0])
     assert res.gamma_bound == pytest.approx(PHI, abs=1e-5)
-    printed = bank.published([1.0])  # Theorem 4.3 at M = 1 is eq:lmi_1step
+    printed = bank.published([1.0])  # Theorem 4.4 at M = 1 is eq:lmi_1step
     assert printed.gamma_bound == pytest.approx(res.gamma_bound, abs=1e-6)
     assert check_certificate(cache, [1.0], res.S0, res.gamma_bound, 1e-9).passed
 
@@ -264,7 +264,7 @@ def test_sound_lmi_with_first_step_weight_only_is_theorem_3_1():
 
 
 def test_searched_sound_bound_never_worse_than_theorem_3_1():
-    """sigma: search on random 3-state systems: the sound bound is <= Theorem 3.1's. On
+    """sigma: search on random 3-state systems: the sound bound is <= Theorem 3.2's. On
     seeds 27 and 36 sigma = (M, 0, ...) is optimal, and its own LMI solve lands ~1e-11
     above the one-step solve: only the exact one-step certificate keeps "<=" true."""
     for seed in (20, 27, 28, 36):
@@ -285,7 +285,7 @@ def test_searched_sound_bound_never_worse_than_theorem_3_1():
 
 
 def test_bad_search_falls_back_to_theorem_3_1(monkeypatch):
-    """The search hands back a sigma whose sound bound is worse than Theorem 3.1 (on the
+    """The search hands back a sigma whose sound bound is worse than Theorem 3.2 (on the
     oscillator, uniform weights at M = 5): sigma = (M, 0, ...) is reported instead, with
     the one-step bound and a closed-loop check for those weights."""
     monkeypatch.setattr(lqr, "search_sigma", lambda obj, M, **kw: ([1.0] * M, 0.0, 1))
@@ -307,7 +307,7 @@ def test_bad_search_falls_back_to_theorem_3_1(monkeypatch):
     one = rep["one_step"]["gamma_bound"]
     assert one == pytest.approx(0.80828, abs=1e-4)
     uniform = LMIBank(oscillator(), lqr.pick_solver("auto")).sound([1.0] * 5).gamma_bound
-    assert uniform > one + 0.02  # the searched sigma alone would lose to Theorem 3.1
+    assert uniform > one + 0.02  # the searched sigma alone would lose to Theorem 3.2
     assert e["sigma"] == [5.0, 0.0, 0.0, 0.0, 0.0] and e["sigma_source"] == "theorem_3_1"
     assert e["sound_gamma_bound"] == one and e["sound_check"]["passed"] is True
     assert e["sound_check"]["points"] == rep["one_step"]["check"]["points"]
@@ -570,7 +570,7 @@ def test_solver_failure_is_status_unknown(monkeypatch, tmp_path, capsys):
     for e in rep["multi_step"]:
         assert e["sound_gamma_bound"] is None and "planted failure" in e["error"]
         assert "sound multi-step LMI (M=2)" in e["error"]
-        assert "Theorem 4.3 LMIs (published, M=2)" in e["error"]
+        assert "Theorem 4.4 LMIs (published, M=2)" in e["error"]
         assert set(e["solvers"]) == {
             "published",
             "published_elementwise",
@@ -662,7 +662,7 @@ def test_fallback_answer_is_trusted_only_through_the_checks(monkeypatch):
 
 def test_real_clarabel_failure_on_printed_lmis_falls_back():
     """A random 3-state system (seed 295) on which CLARABEL fails on the printed
-    Theorem 4.3 LMIs for sigma = (0.1, 0.1, 2.8): SCS solves them, and the sound and
+    Theorem 4.4 LMIs for sigma = (0.1, 0.1, 2.8): SCS solves them, and the sound and
     corrected per-step bounds are unaffected."""
     system, sigma = random_system(295), [0.1, 0.1, 2.8]
     bank = LMIBank(LQRSystemData.from_arrays(**system), "CLARABEL")
@@ -692,7 +692,7 @@ def test_real_clarabel_failure_on_printed_lmis_falls_back():
 
 
 def test_printed_lmi_failure_keeps_the_sound_bound(monkeypatch):
-    """No solver solves the printed Theorem 4.3 LMIs: those fields are null and named in
+    """No solver solves the printed Theorem 4.4 LMIs: those fields are null and named in
     the error (status unknown), the sound and corrected per-step bounds stay filled."""
     import cvxpy as cp
 

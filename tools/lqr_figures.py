@@ -1,4 +1,4 @@
-"""Reproduce the paper's Fig. 1 and Fig. 2 (Example 3.2 revisited) with the sound curves.
+"""Reproduce the paper's Fig. 1 and Fig. 2 (Example 3.3 revisited) with the sound curves.
 
     python tools/lqr_figures.py [OUT_DIR]          # default docs/figures/
 
@@ -10,8 +10,8 @@ Writes, for the scalar example (paper) and the 2-state oscillator (specs/lqr_osc
   published Fig. 2 (DESIGN.md) and with searched weights;
 - ``lqr_figures.json``: every plotted number.
 
-Each figure shows Theorem 4.3 as printed (PSD and entrywise, the latter being the authors'
-code), the published values (scalar Fig. 2), the sound corrected Theorem 4.3, the value
+Each figure shows Theorem 4.4 as printed (PSD and entrywise, the latter being the authors'
+code), the published values (scalar Fig. 2), the sound corrected Theorem 4.4, the value
 function alone, and gamma*, on the same axes. Bounds that certify nothing are drawn at 1
 (the paper caps at 1). It also prints the comparison with the published Fig. 2 values.
 """
@@ -93,11 +93,11 @@ class Example:
 
 
 STYLE = {
-    "published": dict(color="tab:red", ls="-", label="Thm 4.3 as printed (PSD) - unsound"),
+    "published": dict(color="tab:red", ls="-", label="Thm 4.4 as printed (PSD) - unsound"),
     "published_elementwise": dict(
-        color="tab:orange", ls="--", label="Thm 4.3 as printed, entrywise (authors' code)"
+        color="tab:orange", ls="--", label="Thm 4.4 as printed, entrywise (authors' code)"
     ),
-    "sound": dict(color="tab:blue", ls="-", lw=2, label="sound: corrected Thm 4.3 (LMI)"),
+    "sound": dict(color="tab:blue", ls="-", lw=2, label="sound: corrected Thm 4.4 (LMI)"),
     "corrected_per_step": dict(color="tab:purple", ls=":", label="minimal per-step fix (>= M=1)"),
     "value_function": dict(color="tab:green", ls="-.", lw=2, label="sound: value function alone"),
 }
@@ -154,7 +154,7 @@ def fig2(ex: Example, out: Path, progress: bool, seed: int = 0) -> dict:
         marker="s",
         ms=4,
         lw=2,
-        label="sound: corrected Thm 4.3 [searched sigma]",
+        label="sound: corrected Thm 4.4 [searched sigma]",
     )
     ax.plot(
         Ms,

@@ -186,7 +186,7 @@ class LQRSearch(StrictModel):
 
 
 class LQRSpec(StrictModel):
-    """The ``lqr`` task (paper §3-4): gamma*, Theorem 3.1 and (corrected) Theorem 4.3."""
+    """The ``lqr`` task (paper §3-4): gamma*, Theorem 3.2 and (corrected) Theorem 4.4."""
 
     task: Literal["lqr"]
     system: LQRSystem
