@@ -363,21 +363,20 @@ def test_refine_rejects_bad_shares():
 
 @pytest.fixture(scope="module")
 def quadrotor_M3():
-    """The stop-23 quadrotor M = 3 pair on the dt 0.05 plant (guarded): proven at rho 0.955, with a decrease
-    failure in a small pocket (theta ~ +-0.8, z_dot ~ -1.2, theta_dot ~ -+2.93) at V ~ 0.964."""
+    """A guarded quadrotor M = 3 pair on the dt 0.05 plant (tests/data/quadrotor2d/pocket_M3): its
+    condition holds at rho 0.955 and fails in a small pocket (theta ~ +-0.8, z_dot ~ -1.2,
+    theta_dot ~ -+2.93) at V ~ 0.964."""
     from pathlib import Path
 
     from lyapverify.problem import problem_from_spec
     from lyapverify.spec import load_spec
 
-    path = (
-        Path(__file__).resolve().parents[1] / "specs" / "candidates" / "quadrotor2d_dt005_M3.yaml"
-    )
+    path = Path(__file__).resolve().parent / "data" / "quadrotor2d" / "pocket_M3" / "verify.yaml"
     return problem_from_spec(load_spec(path).model, base_dir=path.parent)
 
 
 def test_refined_search_finds_the_quadrotor_pocket(quadrotor_M3):
-    """At rho 0.98 the shipped M = 3 pair fails in a pocket that the search phase alone
+    """At rho 0.98 the pair fails in a pocket that the search phase alone
     misses (the plain score drifts to the origin box; coarse steps jump over the pocket).
     The refined search finds it, and float64 re-simulation confirms a decrease failure."""
     p = quadrotor_M3.with_rho(0.98)

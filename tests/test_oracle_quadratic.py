@@ -123,7 +123,7 @@ def test_cli_bad_input_is_one_line(capsys):
     assert "condition.M" in err and "quadrotor2d_dt005_M2.yaml" in err
 
 
-CANDIDATE = REPO / "specs" / "candidates" / "quadrotor2d_M1.yaml"
+CANDIDATE = REPO / "tests" / "data" / "quadrotor2d" / "thin_bad_set_M1" / "verify.yaml"
 
 
 @pytest.fixture(scope="module")
