@@ -607,7 +607,7 @@ class SubdomainJob(Job):
         self.seed = int(spec.seed if opts.seed is None else opts.seed)
         self.timeout = float(opts.timeout if opts.timeout is not None else spec.verifier.timeout)
         self.chunk_boxes = int(spec.verifier.batch_size)
-        self.max_frontier = int(getattr(spec.verifier, "max_frontier", 2_000_000))
+        self.max_frontier = int(spec.verifier.max_frontier)
         self.region_volume = 0.0
         self.proven_volume = 0.0
         self.leaves = 0

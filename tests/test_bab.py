@@ -1,4 +1,4 @@
-"""Branch-and-bound (lyapverify/bab.py): box bookkeeping, the float rule, the search itself.
+"""Branch-and-bound (lyapverify/bab/): box bookkeeping, the float rule, the search itself.
 
 Soundness checks: proven leaves tile the region exactly and every sampled point of a proven
 leaf satisfies the condition in float64; planted violations are found *by the search* (no PGD
@@ -24,8 +24,8 @@ from lyapverify.bab import (
     BranchAndBound,
     ConditionGraph,
     Queue,
-    _outward,
     margins,
+    outward,
     presplit_region,
     region_sample_check,
     split_boxes,
@@ -103,7 +103,7 @@ def simulate_violation(problem, x, rho):
 def test_outward_rounding_covers_float64_boxes():
     lo = torch.tensor([[0.012, -0.1, 1.0 / 3.0]], dtype=torch.float64)
     up = torch.tensor([[0.7, 0.84, 2.0 / 3.0]], dtype=torch.float64)
-    l32, u32 = _outward(lo, up, torch.float32)
+    l32, u32 = outward(lo, up, torch.float32)
     assert l32.dtype == torch.float32
     assert bool((l32.double() <= lo).all()) and bool((u32.double() >= up).all())
     # and not by more than one ulp

@@ -44,7 +44,7 @@ def _kill_first(kind: str, killed: list):
 
 
 # --------------------------------------------------------------------------------------
-# the adapter over bab.py: boxes in, proven volume + open boxes out, nothing lost
+# the adapter over lyapverify.bab: boxes in, proven volume + open boxes out, nothing lost
 # --------------------------------------------------------------------------------------
 def test_bab_on_boxes_conserves_volume(tmp_path):
     from lyapverify.bab import BaBConfig, BaBState, BranchAndBound, ConditionGraph

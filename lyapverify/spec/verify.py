@@ -18,7 +18,7 @@
     seed: 0
 
 Paths are relative to the spec file. Every section forbids unknown keys. ``verifier`` is
-owned by the branch-and-bound stage (``lyapverify/bab.py``, ``lyapverify/verifier.py``):
+owned by the branch-and-bound stage (``lyapverify/bab/``, ``lyapverify/verifier.py``):
 new verifier settings are added as fields of :class:`VerifierSpec`.
 Shape checks of ONNX files against the system happen when the problem is built
 (:func:`lyapverify.problem.problem_from_spec`), still before any work starts.
@@ -225,7 +225,10 @@ class ConditionSpec(StrictModel):
 
 
 class VerifierSpec(StrictModel):
-    """Branch-and-bound settings. Owned by the BaB stage: add new settings here as fields."""
+    """Branch-and-bound settings. Owned by the BaB stage: add new settings here as fields.
+
+    The verifier's defaults are written here only: :class:`lyapverify.bab.BaBConfig` takes
+    the default of every setting it shares with this section from these fields."""
 
     method: Literal["ibp", "crown", "alpha-crown"] = "crown"
     timeout: PositiveFloat = 600.0  # seconds; the CLI's --timeout overrides it
@@ -233,7 +236,7 @@ class VerifierSpec(StrictModel):
     dtype: Literal["float32", "float64"] = "float32"
     pgd_starts: int = 4096  # PGD falsifier before the search
     pgd_steps: int = 50
-    # -- branch-and-bound (lyapverify/bab.py) --
+    # -- branch-and-bound (lyapverify/bab/) --
     presplit: int = 256  # the root region is cut into about this many boxes
     min_frontier: int = 1024  # small frontiers: split into 2^d children to fill a batch
     max_split_dims: int = 4  # at most 2^max_split_dims children per box and iteration
