@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from lyapverify.errors import UserError
+from lyapverify.files import atomic_torch_save
 from lyapverify.report import exit_code, format_table, jsonable, write_json
 
 SUMMARY = "summary.json"
@@ -876,8 +877,6 @@ class SubdomainJob(Job):
             self.save_checkpoint()
 
     def save_checkpoint(self) -> None:
-        import torch
-
         open_chunks = [c for cs in self.outstanding.values() for c in cs] + self.undecided
         state = {
             "fingerprint": self.entry.fingerprint,
@@ -891,10 +890,7 @@ class SubdomainJob(Job):
             "elapsed_s": self.elapsed_before + time.perf_counter() - self.verify_t0,
             "frontier": open_chunks,
         }
-        tmp = self.ckpt_path.with_suffix(".tmp")
-        self.ckpt_path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(state, tmp)
-        os.replace(tmp, self.ckpt_path)
+        atomic_torch_save(self.ckpt_path, state)
         self._last_ckpt = time.perf_counter()
 
     def _load_checkpoint(self) -> list[dict[str, Any]] | None:

@@ -276,33 +276,51 @@ def _dare_sda(
     return None
 
 
+def _riccati_gain(
+    A: np.ndarray, B: np.ndarray, R: np.ndarray, S: np.ndarray, gamma: float = 1.0
+) -> np.ndarray:
+    """``K = gamma (R + gamma B'SB)^{-1} B'SA`` ``[m, n]``: the gain of ``u = -K x`` for the
+    Riccati solution ``S`` (python-control's sign)."""
+    return gamma * np.linalg.solve(R + gamma * B.T @ S @ B, B.T @ S @ A)
+
+
 def _dare_ok(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray) -> bool:
     """Residual of the ARE small and ``A + BK`` Schur stable (the stabilizing solution)."""
-    S = R + B.T @ P @ B
-    K = -np.linalg.solve(S, B.T @ P @ A)
+    K = -_riccati_gain(A, B, R, P)  # u = K x
     res = Q + A.T @ P @ A + A.T @ P @ B @ K - P
     scale = max(1.0, float(np.linalg.norm(P)), float(np.linalg.norm(Q)))
     return float(np.linalg.norm(res)) <= 1e-9 * scale and spectral_radius(A + B @ K) < 1.0
 
 
+DARE_METHODS = (None, "scipy")
+
+
 def dare(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, gamma: float = 1.0
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    gamma: float = 1.0,
+    method: str | None = None,
 ) -> np.ndarray:
     """Stabilizing solution ``P_gamma [n, n]`` of the discounted ARE (eq:discounted_are,
     gamma where it belongs: the ARE of ``(sqrt(gamma) A, sqrt(gamma) B)``).
 
-    Doubling (fast for small n) with its result verified (residual, stabilizing);
-    otherwise scipy's ``solve_discrete_are``.
+    ``method=None``: doubling (fast for small n) with its result verified (residual,
+    stabilizing), otherwise scipy's ``solve_discrete_are``; ``"scipy"``: scipy's alone.
     """
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
+    if method not in DARE_METHODS:
+        raise ValueError(f"unknown ARE method {method!r}; expected None or 'scipy'")
     if gamma == 0.0:
         return np.array(Q, dtype=np.float64, copy=True)
     g = math.sqrt(gamma)
     Ag, Bg = g * A, g * B
-    P = _dare_sda(Ag, Bg, Q, R)
-    if P is not None and _dare_ok(Ag, Bg, Q, R, P):
-        return P
+    if method is None:
+        P = _dare_sda(Ag, Bg, Q, R)
+        if P is not None and _dare_ok(Ag, Bg, Q, R, P):
+            return P
     try:
         P = sla.solve_discrete_are(Ag, Bg, Q, R)
     except (np.linalg.LinAlgError, ValueError) as err:
@@ -313,13 +331,17 @@ def dare(
 
 
 def dlqr(
-    A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, gamma: float = 1.0
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(K_gamma [m, n], P_gamma [n, n])`` with the paper's sign, ``u = K_gamma x``:
-    ``K_gamma = -gamma (R + gamma B'P_gamma B)^{-1} B'P_gamma A``."""
-    P = dare(A, B, Q, R, gamma)
-    K = -gamma * np.linalg.solve(R + gamma * B.T @ P @ B, B.T @ P @ A)
-    return K, P
+    A: Any, B: Any, Q: Any, R: Any, gamma: float = 1.0, method: str | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Discrete-time LQR, as python-control's ``dlqr(A, B, Q, R) -> (K, S, E)``: the gain
+    ``K [m, n]`` of ``u = -K x`` minimising ``sum_k gamma^k (x'Qx + u'Ru)``, the Riccati
+    solution ``S [n, n]`` (:func:`dare` with ``method``) and the eigenvalues ``E [n]`` of
+    ``A - B K``. ``K = gamma (R + gamma B'SB)^{-1} B'SA``; the paper's ``K_gamma``
+    (``u = K_gamma x``, ``S = P_gamma``) is ``-K``."""
+    A, B, Q, R = (np.atleast_2d(np.asarray(v, dtype=np.float64)) for v in (A, B, Q, R))
+    S = dare(A, B, Q, R, gamma, method)
+    K = _riccati_gain(A, B, R, S, gamma)
+    return K, S, np.linalg.eigvals(A - B @ K)
 
 
 def spectral_radius(F: np.ndarray) -> float:
@@ -366,7 +388,8 @@ def closed_loop(sys: LQRSystemData, gamma: float) -> ClosedLoop:
         K = np.zeros((sys.m, sys.n))
         P = sys.Q.copy()
     else:
-        K, P = dlqr(sys.A, sys.B, sys.Q, sys.R, gamma)
+        K_pc, P, _ = dlqr(sys.A, sys.B, sys.Q, sys.R, gamma)
+        K = -K_pc  # u = K_gamma x
     F = sys.A + sys.B @ K
     return ClosedLoop(float(gamma), P, K, F, spectral_radius(F))
 

@@ -7,7 +7,7 @@ bounded. Equilibria and limits are non-persistent buffers: a state dict holds on
 trained weights (plus ``eps`` for certificates), and is loaded into a module built from
 the system.
 
-- :class:`MLP`: ``Linear-act-...-Linear``.
+- :func:`mlp`, :class:`MLP`: ``Linear-act-...-Linear`` (a Sequential; a module holding one).
 - :class:`Controller`: ``u = sat(net(x) - net(x*) + u*)``, saturated to the control limits.
 - :class:`LinearController`: ``u = sat(u* - K (x - x*))`` (e.g. LQR).
 - :class:`NeuralLyapunov`: ``V = |phi(x) - phi(x*)| + ||(eps I + R^T R)(x - x*)||_1``.
@@ -42,8 +42,26 @@ def _activation(name: str, negative_slope: float) -> nn.Module:
     raise ValueError(f"unknown activation {name!r}; expected one of {', '.join(ACTIVATIONS)}")
 
 
+def mlp(
+    in_dim: int,
+    hidden: Sequence[int],
+    out_dim: int,
+    activation: str = "leaky_relu",
+    negative_slope: float = 0.01,
+) -> nn.Sequential:
+    """``Linear(in, h1) - act - ... - Linear(h_last, out)``: ``x: [B, in] -> [B, out]``, the
+    Linear layers at the even indices (state-dict keys ``0.weight``, ``2.weight``, ...)."""
+    dims = [int(in_dim), *(int(h) for h in hidden), int(out_dim)]
+    mods: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        mods.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            mods.append(_activation(activation, negative_slope))
+    return nn.Sequential(*mods)
+
+
 class MLP(nn.Module):
-    """``Linear(in, h1) - act - ... - Linear(h_last, out)``; ``x: [B, in] -> [B, out]``.
+    """:func:`mlp` as ``self.layers``; ``x: [B, in] -> [B, out]``.
 
     Linear layers sit at the even indices of ``self.layers`` (``layers.0``, ``layers.2``, ...).
     """
@@ -60,13 +78,7 @@ class MLP(nn.Module):
         self.in_dim, self.out_dim = int(in_dim), int(out_dim)
         self.hidden = tuple(int(h) for h in hidden)
         self.activation, self.negative_slope = activation, float(negative_slope)
-        dims = [self.in_dim, *self.hidden, self.out_dim]
-        mods: list[nn.Module] = []
-        for i in range(len(dims) - 1):
-            mods.append(nn.Linear(dims[i], dims[i + 1]))
-            if i < len(dims) - 2:
-                mods.append(_activation(activation, negative_slope))
-        self.layers = nn.Sequential(*mods)
+        self.layers = mlp(self.in_dim, self.hidden, self.out_dim, activation, negative_slope)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)

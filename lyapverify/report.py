@@ -6,15 +6,13 @@ Keys every report has (DESIGN.md): ``task``, ``status``, ``timing.total_s``,
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lyapverify.files import atomic_write_json
 from lyapverify.version import __version__
 
 # status -> process exit code (DESIGN.md): 0 the check the spec asks for passed, 1 falsified,
@@ -67,14 +65,9 @@ def build_report(
 
 
 def write_json(report: dict[str, Any], path: Path) -> None:
-    """Write atomically: a crash never leaves half a report."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(report, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    """Write atomically (:func:`lyapverify.files.atomic_write_json`): a crash never leaves
+    half a report."""
+    atomic_write_json(path, report)
 
 
 def exact(v: float | None) -> str:

@@ -35,6 +35,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from lyapverify.certificate import negated_decrease, rollout
+
 DECREASE_INDEX = 0
 
 
@@ -115,22 +117,23 @@ class UnrolledCondition(nn.Module):
     # -- evaluation ---------------------------------------------------------------------
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         V0 = self.lyapunov(x)  # [B, 1]
-        weighted = None
         margins: list[torch.Tensor] = []
+        steps = self._future_values(x, margins)
+        neg_F = negated_decrease(V0, steps, self.sigma, self.alpha)  # -F(x), eq:generalized_loss
+        return torch.cat([neg_F, *margins, V0 - self.rho], dim=1)
+
+    def _future_values(self, x: torch.Tensor, margins: list[torch.Tensor]):
+        """Yields ``V(x_{k+i}): [B, 1]`` for ``i = 1..M``; after each, appends that step's lower
+        and upper margins ``[B, n]`` to ``margins`` (the graph records step, term, margins)."""
         xi = x
-        for i in range(self.M):
+        for _ in range(self.M):
             xi = self.system(xi, self.controller(xi))  # x_{k+i+1}
-            term = (self.sigma[i] / self.M) * self.lyapunov(xi)
-            weighted = term if weighted is None else weighted + term
+            yield self.lyapunov(xi)
             margins.append(xi - self.lower)
             margins.append(self.upper - xi)
-        neg_F = (1.0 - self.alpha) * V0 - weighted  # -F(x), eq:generalized_loss
-        return torch.cat([neg_F, *margins, V0 - self.rho], dim=1)
 
     def rollout(self, x: torch.Tensor) -> torch.Tensor:
         """``x: [B, n] -> x_{k+1..k+M}: [B, M, n]``."""
-        from lyapverify.certificate import rollout
-
         return rollout(self.system, self.controller, x, self.M)
 
 

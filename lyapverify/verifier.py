@@ -22,8 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,7 @@ import torch
 
 from lyapverify.attack import falsify_before_search
 from lyapverify.errors import UserError
+from lyapverify.files import atomic_torch_save
 from lyapverify.finalize import VerifyResult, finish_proof, format_result, result
 
 CKPT_VERSION = 1
@@ -227,18 +226,6 @@ def checkpoint_path(ctx: Any, digest: str) -> Path:
     return d / f"{stem}.{digest[:12]}.ckpt"
 
 
-def _write_atomic(obj: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
 def _load_checkpoint(path: Path) -> dict[str, Any] | None:
     """The checkpoint at ``path`` (None if there is none); one-line UserError if it belongs to
     another spec or cannot be read (its graph is checked by :func:`_check_graph`)."""
@@ -348,7 +335,8 @@ def _verify_problem(  # noqa: C901 - the verify job's phases in order (export, r
     def save(st: BaBState) -> None:
         if ckpt_path is None:
             return
-        _write_atomic(
+        atomic_torch_save(
+            ckpt_path,
             {
                 "version": CKPT_VERSION,
                 "graph_sha256": graph.sha256,
@@ -356,7 +344,6 @@ def _verify_problem(  # noqa: C901 - the verify job's phases in order (export, r
                 "search": search,
                 "bab_state": st.state_dict(),
             },
-            ckpt_path,
         )
 
     # -- falsifier before the search, then BaB ------------------------------------------------

@@ -14,15 +14,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg as sla
+
+from lyapverify.lqr import dlqr
 
 A = np.array([[1.0, 0.1], [0.0, 1.0]])
 B = np.array([[0.0], [0.1]])
 
 
 def _lqr():
-    P = sla.solve_discrete_are(A, B, np.eye(2), np.eye(1))
-    K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    K, P, _ = dlqr(A, B, np.eye(2), np.eye(1), method="scipy")
     return K, P
 
 

@@ -20,6 +20,7 @@ from lyapverify.attack import (
     recheck_by_simulation,
     sample_region,
 )
+from lyapverify.lqr import dlqr
 from lyapverify.problem import VerificationProblem
 from lyapverify.systems import get_system
 
@@ -31,8 +32,7 @@ def _lqr_pendulum():
     s = get_system("pendulum")
     A = np.array([[1.0, 0.05], [0.05 * 9.81 / 0.5, 1 - 0.05 * 0.1 / 0.0375]])
     B = np.array([[0.0], [0.05 / 0.0375]])
-    P = sla.solve_discrete_are(A, B, np.eye(2), np.eye(1))
-    K = np.linalg.solve(np.eye(1) + B.T @ P @ B, B.T @ P @ A)
+    K, P, _ = dlqr(A, B, np.eye(2), np.eye(1), method="scipy")
     ctrl = nets.LinearController(K, s.u_eq, s.x_eq, s.u_lower, s.u_upper)
     V = nets.QuadraticLyapunov.from_matrix(P, s.x_eq)
     return s, ctrl, V
@@ -275,8 +275,7 @@ def _face_sliver_problem():
     perm = [0, 2, 4, 1, 3, 5]  # (p1, p2, p3, v1, v2, v3)
     A = sla.block_diag(A1, A1, A1)[np.ix_(perm, perm)]
     B = sla.block_diag(B1, B1, B1)[perm]
-    P = sla.solve_discrete_are(A, B, np.diag([1, 1, 1, 0.1, 0.1, 0.1]), np.eye(3))
-    K = np.linalg.solve(np.eye(3) + B.T @ P @ B, B.T @ P @ A)
+    K, P, _ = dlqr(A, B, np.diag([1, 1, 1, 0.1, 0.1, 0.1]), np.eye(3), method="scipy")
     lo, up = [-1.0] * 3 + [-10.0] * 3, [1.0] * 3 + [10.0] * 3
     s = get_system(
         "linear", {"A": A.tolist(), "B": B.tolist(), "domain_lower": lo, "domain_upper": up}

@@ -80,7 +80,8 @@ def example_gain(g: float) -> float:
 
 @pytest.mark.parametrize("g", [0.05, 0.2, 1 / 3, 0.5, 0.8, 1.0])
 def test_dlqr_matches_example_3_2_gain(g):
-    K, P = dlqr(np.array([[2.0]]), np.array([[1.0]]), np.eye(1), np.eye(1), g)
+    K_pc, P, _ = dlqr(np.array([[2.0]]), np.array([[1.0]]), np.eye(1), np.eye(1), g)
+    K = -K_pc  # the paper's u = K_gamma x
     assert K[0, 0] == pytest.approx(example_gain(g), abs=1e-12)
 
 
@@ -95,7 +96,8 @@ def test_printed_are_form_disagrees_with_the_example():
     p = brentq(printed, 1.0, 100.0)
     k_printed = -2 * p / (g * p + 1)
     assert abs(k_printed - example_gain(g)) > 0.05
-    K, _ = dlqr(np.array([[2.0]]), np.array([[1.0]]), np.eye(1), np.eye(1), g)
+    K_pc, _, _ = dlqr(np.array([[2.0]]), np.array([[1.0]]), np.eye(1), np.eye(1), g)
+    K = -K_pc  # the paper's u = K_gamma x
     assert abs(K[0, 0] - example_gain(g)) < 1e-12
 
 
@@ -110,7 +112,8 @@ def test_dare_is_bellman_equation_on_random_systems():
         C = rng.normal(size=(n, n))
         Q, R = C.T @ C, np.eye(m) * rng.uniform(0.2, 2)
         g = float(rng.uniform(0.05, 1.0))
-        K, P = dlqr(A, B, Q, R, g)
+        K_pc, P, _ = dlqr(A, B, Q, R, g)
+        K = -K_pc  # the paper's u = K_gamma x
         F = A + B @ K
         np.testing.assert_allclose(
             P, Q + K.T @ R @ K + g * F.T @ P @ F, atol=1e-8 * np.abs(P).max()

@@ -15,12 +15,13 @@ import yaml
 
 from lyapverify import nets
 from lyapverify.errors import SpecError
+from lyapverify.lqr import dlqr
 from lyapverify.problem import VerificationProblem
 from lyapverify.spec import load_spec, validate_spec
 from lyapverify.synthesis import losses
 from lyapverify.synthesis.boxes import Partition, initial_partition
 from lyapverify.synthesis.data import Dataset, boundary_samples, near_origin_samples
-from lyapverify.synthesis.models import lqr, set_linear
+from lyapverify.synthesis.models import set_linear
 from lyapverify.systems import get_system
 from lyapverify.tasks import RunContext
 from lyapverify.unroll import UnrolledCondition
@@ -163,7 +164,7 @@ def test_set_linear_is_exact():
 def test_lqr_gain_stabilises():
     A = np.array(A2)
     B = np.array(B2)
-    K, P = lqr(A, B, np.eye(2), np.eye(1))
+    K, P, _ = dlqr(A, B, np.eye(2), np.eye(1), method="scipy")
     assert np.abs(np.linalg.eigvals(A - B @ K)).max() < 1
 
 
@@ -230,7 +231,7 @@ def _linear_problem(K, rho):
     s = get_system("linear", {"A": A2, "B": B2, "u_lower": [-1.0], "u_upper": [1.0]})
     Kn = np.asarray(K, dtype=float)
     c = nets.LinearController(Kn, s.u_eq, s.x_eq, s.u_lower, s.u_upper)
-    _, P = lqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1))
+    _, P, _ = dlqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1), method="scipy")
     V = nets.QuadraticLyapunov.from_matrix(P, s.x_eq)
     return VerificationProblem(
         s,
@@ -257,7 +258,7 @@ def _check(problem, rho):
 
 
 def test_certify_partition_finds_planted_violation():
-    K, _ = lqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1))
+    K, _, _ = dlqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1), method="scipy")
     bad = _linear_problem(-K, 5.0)  # the sign flipped: the loop is unstable
     r = _check(bad, 5.0)
     assert r.status == "falsified"
@@ -268,7 +269,7 @@ def test_certify_partition_finds_planted_violation():
 
 
 def test_certify_partition_proves_lqr_level():
-    K, P = lqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1))
+    K, P, _ = dlqr(np.array(A2), np.array(B2), np.eye(2), np.eye(1), method="scipy")
     good = _linear_problem(K, None)
     rho = 0.5 * float(np.linalg.eigvalsh(P).min())  # {V <= rho} well inside X, |u| small
     r = _check(good, rho)

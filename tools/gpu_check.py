@@ -50,9 +50,9 @@ sys.path.insert(0, str(REPO))
 def quadrotor_spec(d: Path) -> Path:
     """A generated 2-D quadrotor verify spec (LQR + quadratic V), see the module docstring."""
     import numpy as np
-    import scipy.linalg as sla
     import torch
 
+    from lyapverify.lqr import dlqr
     from lyapverify.systems import get_system
 
     s = get_system("quadrotor2d").double()
@@ -60,8 +60,7 @@ def quadrotor_spec(d: Path) -> Path:
     n, m = x0.numel(), u0.numel()
     A = torch.autograd.functional.jacobian(lambda x: s(x[None], u0[None])[0], x0).numpy()
     B = torch.autograd.functional.jacobian(lambda u: s(x0[None], u[None])[0], u0).numpy()
-    P = sla.solve_discrete_are(A, B, np.eye(n), np.eye(m))
-    K = np.linalg.solve(np.eye(m) + B.T @ P @ B, B.T @ P @ A)
+    K, P, _ = dlqr(A, B, np.eye(n), np.eye(m), method="scipy")
     Pi = np.linalg.inv(P)
     b = s.domain_upper.numpy()
     rho = 0.2 * min(b[i] ** 2 / Pi[i, i] for i in range(n))

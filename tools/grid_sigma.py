@@ -53,11 +53,11 @@ def simplex_grid(M: int, step: float, smin: float) -> list[tuple[float, ...]]:
 
 
 def score_init(spec, sigma, samples: int, seed: int) -> dict:
+    from lyapverify.lqr import dlqr
     from lyapverify.synthesis.models import (
         clean_volume,
         closed_loop_lyapunov,
         linearise,
-        lqr,
         search_gain,
     )
 
@@ -67,7 +67,11 @@ def score_init(spec, sigma, samples: int, seed: int) -> dict:
     n, m = B.shape
     Q = _mat(spec.init.Q, n)
     R = _mat(spec.init.R, m)
-    K0 = np.asarray(spec.init.K, float) if spec.init.K is not None else lqr(A, B, Q, R)[0]
+    K0 = (
+        np.asarray(spec.init.K, float)
+        if spec.init.K is not None
+        else dlqr(A, B, Q, R, method="scipy")[0]
+    )
     g = torch.Generator().manual_seed(seed)
     K, _ = search_gain(
         system,

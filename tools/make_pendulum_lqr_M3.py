@@ -31,7 +31,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg as sla
 import torch
 from scipy.optimize import minimize
 
@@ -40,6 +39,7 @@ sys.path.insert(0, str(REPO))
 
 from lyapverify.attack import falsified_level, find_counterexamples, recheck_by_simulation  # noqa: E402
 from lyapverify.export import check_onnx, to_onnx  # noqa: E402
+from lyapverify.lqr import dlqr  # noqa: E402
 from lyapverify.nets import LinearController, QuadraticLyapunov  # noqa: E402
 from lyapverify.problem import VerificationProblem  # noqa: E402
 from lyapverify.roa import roa_volume  # noqa: E402
@@ -135,8 +135,7 @@ def search(A, B, starts: int, iters: int) -> np.ndarray:
     for s in range(starts):
         Q = np.diag([10 ** rng.uniform(-1, 2), 10 ** rng.uniform(-2, 1)])
         R = np.array([[10 ** rng.uniform(-1, 1)]])
-        Pl = sla.solve_discrete_are(A, B, Q, R)
-        K = np.linalg.solve(R + B.T @ Pl @ B, B.T @ Pl @ A)
+        K, Pl, _ = dlqr(A, B, Q, R, method="scipy")
         w, U = np.linalg.eigh(Pl)
         # start from the LQR's own P: eigenvalue 1 along U[:, 1], w0 / w1 along U[:, 0]
         z0 = np.array([K[0, 0], K[0, 1], math.log(w[0] / w[1]), math.atan2(U[1, 1], U[0, 1])])

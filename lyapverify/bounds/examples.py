@@ -18,14 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-
-def mlp(sizes, neg_slope=0.01, relu=False) -> nn.Sequential:
-    layers: list = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU() if relu else nn.LeakyReLU(neg_slope))
-    return nn.Sequential(*layers)
+from lyapverify.nets import mlp
 
 
 class Pendulum(nn.Module):
@@ -70,8 +63,8 @@ class PendulumDecrease(_MStepDecrease):
         self.u_max = u_max
         with torch.random.fork_rng():
             torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
-            self.controller = mlp([2, 8, 8, 8, 1])
-            self.phi = mlp([2, 16, 16, 8, 1])
+            self.controller = mlp(2, [8, 8, 8], 1)
+            self.phi = mlp(2, [16, 16, 8], 1)
         self.plant = Pendulum()
         self.register_buffer("x0", torch.zeros(1, 2))
 
@@ -106,7 +99,7 @@ class PathTrackingQuadratic(_MStepDecrease):
         self.u_max = u_max
         with torch.random.fork_rng():
             torch.manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=g)))
-            self.controller = mlp([2, 8, 8, 8, 1], relu=True)
+            self.controller = mlp(2, [8, 8, 8], 1, "relu")
             R = torch.randn(2, 2) * 0.5
         self.register_buffer("P", 0.01 * torch.eye(2) + R.T @ R)
         self.plant = PathTracking()

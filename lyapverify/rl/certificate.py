@@ -38,27 +38,19 @@ from typing import Any
 import torch
 from torch import nn
 
+from lyapverify.certificate import decrease
 from lyapverify.errors import UserError
+from lyapverify.files import atomic_torch_save
+from lyapverify.nets import mlp
 from lyapverify.rl.policies import Policy
 from lyapverify.rl.train import rollout_states, wrap_states
 from lyapverify.systems.base import System
 
-
 # -- networks -----------------------------------------------------------------------------
-def mlp(
-    in_dim: int, out_dim: int, width: int = 64, depth: int = 3, slope: float = 0.01
-) -> nn.Sequential:
-    """``depth`` hidden layers of ``width`` with LeakyReLU, then a linear output layer."""
-    layers: list[nn.Module] = []
-    d = in_dim
-    for _ in range(depth):
-        layers += [nn.Linear(d, width), nn.LeakyReLU(slope)]
-        d = width
-    layers.append(nn.Linear(d, out_dim))
-    return nn.Sequential(*layers)
+SLOPE = 0.01  # LeakyReLU negative slope of phi and the sigma network (Appendix D)
 
 
-def kaiming_init(net: nn.Sequential, slope: float = 0.01) -> None:
+def kaiming_init(net: nn.Sequential, slope: float = SLOPE) -> None:
     """Kaiming-normal weights (fan-in, leaky ReLU gain), zero biases (Appendix D)."""
     for m in net.modules():
         if isinstance(m, nn.Linear):
@@ -67,12 +59,13 @@ def kaiming_init(net: nn.Sequential, slope: float = 0.01) -> None:
 
 
 class StepWeights(nn.Module):
-    """σ(x) = M · softmax(net(obs)): ``obs [B, d] -> [B, M]``, (1/M) Σ σ_i = 1."""
+    """σ(x) = M · softmax(net(obs)): ``obs [B, d] -> [B, M]``, (1/M) Σ σ_i = 1; ``net`` has
+    ``depth`` LeakyReLU hidden layers of ``width``."""
 
     def __init__(self, obs_dim: int, M: int, width: int = 64, depth: int = 3):
         super().__init__()
         self.M = int(M)
-        self.net = mlp(obs_dim, self.M, width, depth)
+        self.net = mlp(obs_dim, [width] * depth, self.M, "leaky_relu", SLOPE)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.M * torch.softmax(self.net(obs), dim=-1)
@@ -97,7 +90,7 @@ class Certificate(nn.Module):
         super().__init__()
         d = int(obs_eq.shape[-1])
         self.value = value
-        self.phi = mlp(d, 1, width, depth)
+        self.phi = mlp(d, [width] * depth, 1, "leaky_relu", SLOPE)
         kaiming_init(self.phi)
         self.register_buffer("obs_eq", obs_eq.detach().reshape(1, d).clone())
         self.register_buffer("J_eq", torch.as_tensor(float(J_eq)).reshape(1, 1))
@@ -125,7 +118,7 @@ def lyapunov_residual(V_traj: torch.Tensor, sigma: torch.Tensor, alpha: float) -
     M = sigma.shape[-1]
     if V_traj.shape[-1] != M + 1:
         raise ValueError(f"V_traj has {V_traj.shape[-1]} states, expected M + 1 = {M + 1}")
-    return (sigma * V_traj[:, 1:]).sum(dim=-1) / M - (1.0 - alpha) * V_traj[:, 0]
+    return decrease(V_traj[:, 0], V_traj[:, 1:], sigma, alpha)
 
 
 # -- the equilibrium and the data ----------------------------------------------------------
@@ -446,7 +439,6 @@ def train_certificate(  # noqa: C901 - the certificate's training loop and its s
     def save(epoch: int) -> None:
         if checkpoint is None:
             return
-        tmp = Path(str(checkpoint) + ".tmp")
         blob = {
             "phi": cert.phi.state_dict(),
             "sigma": sigma.state_dict(),
@@ -464,8 +456,7 @@ def train_certificate(  # noqa: C901 - the certificate's training loop and its s
             blob["gen_data"] = gen_data.get_state()
             blob["data"] = (data.obs.cpu(), data.J.cpu(), data.x0.cpu())
             blob["hard"] = (hard.obs.cpu(), hard.J.cpu(), hard.x0.cpu()) if hard else None
-        torch.save(blob, tmp)
-        tmp.replace(checkpoint)
+        atomic_torch_save(checkpoint, blob)
 
     bar = tqdm(
         range(start, cfg.epochs), desc=desc, disable=not progress, initial=start, total=cfg.epochs

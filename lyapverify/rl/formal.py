@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from lyapverify.attack import Recheck  # the float64 re-simulation record BaB reads
+from lyapverify.certificate import negated_decrease
 from lyapverify.rl.certificate import Certificate, StepWeights, lyapunov_residual, observe
 from lyapverify.rl.policies import Policy
 from lyapverify.rl.train import rollout_states
@@ -140,14 +141,16 @@ class FormalCondition(nn.Module):
         obs = observe(self.system, x)
         V0 = self.V_obs(obs)
         s = self.step_weights(obs)  # [B, M], softmax inside the graph
-        acc = None
-        xi = x
-        for i in range(self.M):
-            xi = self.system.step(xi, self.actor(observe(self.system, xi)))
-            term = s[:, i : i + 1] * self.V(xi)
-            acc = term if acc is None else acc + term
-        neg_F = (1.0 - self.alpha) * V0 - acc / self.M  # −F, eq:lyapunov_residual
+        steps = self._future_values(x)
+        neg_F = negated_decrease(V0, steps, s, self.alpha)  # −F, eq:lyapunov_residual
         return torch.cat([neg_F, V0 - self.rho], dim=1)
+
+    def _future_values(self, x: torch.Tensor):
+        """Yields ``V(x_{k+i}): [B, 1]`` for ``i = 1..M`` under the deterministic policy."""
+        xi = x
+        for _ in range(self.M):
+            xi = self.system.step(xi, self.actor(observe(self.system, xi)))
+            yield self.V(xi)
 
 
 @dataclass

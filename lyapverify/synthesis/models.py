@@ -1,7 +1,6 @@
 """Networks for joint synthesis (Appendix F) and their LQR initialisation.
 
 - :func:`linearise`: ``A = df/dx``, ``B = df/du`` at the equilibrium (autograd, float64).
-- :func:`lqr`: discrete LQR gain ``K`` and Riccati matrix ``P`` for ``(A, B, Q, R)``.
 - :func:`lqr_gain`: the gain and quadratic certificate of a spec's ``init`` section (LQR,
   optionally improved by :func:`search_gain`).
 - :func:`set_linear`: set an MLP controller's weights so that ``net(x) - net(x*) = -K (x - x*)``
@@ -23,6 +22,7 @@ import torch
 from torch import nn
 
 from lyapverify import nets
+from lyapverify.lqr import LQRSolverError, dlqr
 
 
 def linearise(system: nn.Module) -> tuple[np.ndarray, np.ndarray]:
@@ -35,14 +35,6 @@ def linearise(system: nn.Module) -> tuple[np.ndarray, np.ndarray]:
     A = torch.autograd.functional.jacobian(lambda x: s(x, u0), x0).reshape(n, n)
     B = torch.autograd.functional.jacobian(lambda u: s(x0, u), u0).reshape(n, m)
     return A.numpy(), B.numpy()
-
-
-def lqr(A: np.ndarray, B: np.ndarray, Q: Any, R: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Discrete-time LQR: ``(K [m, n], P [n, n])`` with ``u = -K x``."""
-    Q, R = np.atleast_2d(np.asarray(Q, float)), np.atleast_2d(np.asarray(R, float))
-    P = sla.solve_discrete_are(A, B, Q, R)
-    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-    return K, 0.5 * (P + P.T)
 
 
 def closed_loop_lyapunov(A: np.ndarray, B: np.ndarray, K: np.ndarray, Q: Any) -> np.ndarray:
@@ -285,8 +277,8 @@ def search_gain(
     for q in (0.1, 1.0, 10.0):
         for r in (0.1, 1.0, 10.0):
             try:
-                starts.append(lqr(A, B, q * Q, r * R)[0])
-            except (np.linalg.LinAlgError, ValueError):
+                starts.append(dlqr(A, B, q * Q, r * R, method="scipy")[0])
+            except (np.linalg.LinAlgError, LQRSolverError):
                 continue
     scored = sorted(((score(k.reshape(-1)), i) for i, k in enumerate(starts)))
     best_f, best_z = scored[0][0], starts[scored[0][1]].reshape(-1)
@@ -321,7 +313,7 @@ def lqr_gain(
     A, B = linearise(system)
     n, m = B.shape
     Q, R = _matrix(init.Q, n), _matrix(init.R, m)
-    K_lqr, P = lqr(A, B, Q, R)
+    K_lqr, P, _ = dlqr(A, B, Q, R, method="scipy")
     K = np.asarray(init.K, dtype=float) if init.K is not None else K_lqr
     searched = None
     if init.search_iters > 0:

@@ -39,6 +39,7 @@ import torch
 
 from lyapverify import nets
 from lyapverify.errors import UserError
+from lyapverify.files import atomic_torch_save
 from lyapverify.problem import VerificationProblem
 from lyapverify.report import format_table, jsonable
 from lyapverify.roa import plot_certified_set, roa_volume
@@ -313,9 +314,7 @@ class Checker:
 # checkpoints
 # --------------------------------------------------------------------------------------
 def _save(path: Path, syn: Synthesizer, loop: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"syn": syn.state_dict(), "loop": loop}, tmp)
-    tmp.replace(path)
+    atomic_torch_save(path, {"syn": syn.state_dict(), "loop": loop})
 
 
 def _load(path: Path, syn: Synthesizer) -> dict[str, Any]:

@@ -41,6 +41,7 @@ import torch
 
 from lyapverify import nets
 from lyapverify.errors import UserError
+from lyapverify.files import atomic_torch_save
 from lyapverify.problem import VerificationProblem
 from lyapverify.report import format_table, jsonable
 from lyapverify.roa import roa_volume
@@ -344,12 +345,6 @@ def _load_progress(path: Path, spec: Any, seed: int) -> dict[str, Any] | None:
     return d
 
 
-def _save_progress(path: Path, d: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(d, tmp)
-    tmp.replace(path)
-
-
 # --------------------------------------------------------------------------------------
 # the proof and the output
 # --------------------------------------------------------------------------------------
@@ -445,7 +440,7 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
     for key in ("stage_specs", "pairs", "rows", "logs"):
         done.setdefault(key, [])
     resumed = len(done["stage_specs"])
-    _save_progress(ppath, done)
+    atomic_torch_save(ppath, done)
     stages = spec.volume_pgd.stages
     t_train = time.monotonic()
     for i in range(resumed, len(stages)):
@@ -459,7 +454,7 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
         done["rows"].append(_stage_row(i, stages[i], res))
         done["logs"].append(res["log"])
         done["stage_specs"].append(stages[i].model_dump(mode="json"))
-        _save_progress(ppath, done)
+        atomic_torch_save(ppath, done)
     train_s = time.monotonic() - t_train
     report = _report(spec, seed, start, done, train_s)
     report["training"]["resumed_stages"] = resumed

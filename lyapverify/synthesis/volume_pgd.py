@@ -48,7 +48,7 @@ import torch
 
 from lyapverify import nets
 from lyapverify.attack import find_counterexamples
-from lyapverify.certificate import closed_loop_step
+from lyapverify.certificate import closed_loop_step, decrease
 from lyapverify.synthesis.losses import linearised_excess, size_loss
 from lyapverify.synthesis.models import linearise
 from lyapverify.unroll import UnrolledCondition
@@ -309,13 +309,13 @@ class VolumePGD:
         """``(V(x), F(x), e(x))``, each ``[B]``: eq:verifier_condition's F with weights sigma
         and ``alpha``; ``e`` the largest signed exit of ``x_{k+1..k+M}`` (half widths)."""
         V0 = self.V(x)[:, 0]
-        xi, w, e = x, 0.0, None
-        for i in range(self.M):
+        xi, V_next, e = x, [], None
+        for _ in range(self.M):
             xi = closed_loop_step(self.system, self.controller, xi)
-            w = w + self.sigma[i] / self.M * self.V(xi)[:, 0]
+            V_next.append(self.V(xi)[:, 0])
             ei = torch.maximum((xi - self.up) / self.hw, (self.lo - xi) / self.hw).amax(1)
             e = ei if e is None else torch.maximum(e, ei)
-        return V0, w - (1 - alpha) * V0, e
+        return V0, decrease(V0, V_next, self.sigma, alpha), e
 
     def stability(self, x: torch.Tensor) -> torch.Tensor:
         """eq:stability_loss with the level margin ``delta`` and the exit margin: ``[B]``."""
