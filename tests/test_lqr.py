@@ -29,6 +29,7 @@ from lyapverify.lqr import (
     scan_threshold,
     search_sigma,
 )
+from lyapverify.lqr import task as lqr_task
 from lyapverify.spec import validate_spec
 from lyapverify.tasks import RunContext
 
@@ -291,7 +292,7 @@ def test_bad_search_falls_back_to_theorem_3_1(monkeypatch):
     """The search hands back a sigma whose sound bound is worse than Theorem 3.2 (on the
     oscillator, uniform weights at M = 5): sigma = (M, 0, ...) is reported instead, with
     the one-step bound and a closed-loop check for those weights."""
-    monkeypatch.setattr(lqr, "search_sigma", lambda obj, M, **kw: ([1.0] * M, 0.0, 1))
+    monkeypatch.setattr(lqr_task, "search_sigma", lambda obj, M, **kw: ([1.0] * M, 0.0, 1))
     res = run_spec_dict(
         {
             "task": "lqr",
