@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="no progress bars (they are off anyway when stderr is not a terminal)",
     )
-    from lyapverify.batch import add_arguments as add_batch_arguments
+    from lyapverify.jobs.batch import add_arguments as add_batch_arguments
 
     batch = sub.add_parser("batch", help="run many specs on local workers or a Ray cluster")
     add_batch_arguments(batch)
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "run":
             return _cmd_run(args)
         if args.command == "batch":
-            from lyapverify.batch import cmd_batch
+            from lyapverify.jobs.batch import cmd_batch
 
             return cmd_batch(args)
     except UserError as err:

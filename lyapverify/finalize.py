@@ -1,5 +1,5 @@
 """The end of a proof, one path for the local verifier (:mod:`lyapverify.verifier`) and the
-distributed one (:mod:`lyapverify.distributed`): once branch-and-bound has a verdict,
+distributed one (:mod:`lyapverify.jobs`): once branch-and-bound has a verdict,
 
 1. a counterexample found elsewhere (a worker) is re-checked by float64 simulation;
 2. a ``verified`` verdict is re-checked on ``verifier.sample_check`` float64 samples of

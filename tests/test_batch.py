@@ -10,18 +10,22 @@ from pathlib import Path
 import pytest
 from batch_specs import lqr_spec
 
-from lyapverify import batch as batch_mod
-from lyapverify import distributed
-from lyapverify.batch import (
+from lyapverify.cli import main, run_spec
+from lyapverify.jobs import (
     BatchOptions,
+    Event,
+    Outcome,
+    Pool,
+    Task,
     complete_report,
     report_file,
     run_batch,
+    run_tasks,
     validate_specs,
     worst_status,
 )
-from lyapverify.cli import main, run_spec
-from lyapverify.distributed import Event, Outcome, Pool, Task, run_tasks
+from lyapverify.jobs import batch as batch_mod
+from lyapverify.jobs import pool as pool_mod
 from lyapverify.tasks import RunContext
 
 
@@ -40,7 +44,7 @@ def _one_line(capsys) -> str:
 # bad input: exit 2, one line naming the spec, nothing started, nothing written
 # --------------------------------------------------------------------------------------
 def test_missing_spec_among_valid(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     good = lqr_spec(tmp_path, 2.0)
     out = tmp_path / "out"
     assert main(["batch", str(good), str(tmp_path / "missing.yaml"), "--out", str(out)]) == 2
@@ -50,7 +54,7 @@ def test_missing_spec_among_valid(tmp_path, capsys, monkeypatch):
 
 
 def test_invalid_spec_among_valid(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     a, b = lqr_spec(tmp_path, 2.0), lqr_spec(tmp_path, 3.0)
     bad = tmp_path / "bad.yaml"
     bad.write_text("task: lqr\nsystem: {A: [[2.0]], B: [[1.0, 2.0]], Q: [[1.0]], R: [[1.0]]}\n")
@@ -63,7 +67,7 @@ def test_invalid_spec_among_valid(tmp_path, capsys, monkeypatch):
 
 def test_bad_model_file_names_the_spec(tmp_path, capsys, monkeypatch):
     """A verify spec whose model file is broken is caught before any work (problem built)."""
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     (tmp_path / "ctrl.onnx").write_bytes(b"not onnx")
     spec = tmp_path / "v.yaml"
     spec.write_text(
@@ -86,7 +90,7 @@ def test_bad_model_file_names_the_spec(tmp_path, capsys, monkeypatch):
     ],
 )
 def test_bad_flags(tmp_path, capsys, monkeypatch, flags, word):
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     assert main(["batch", str(lqr_spec(tmp_path, 2.0)), "--out", str(tmp_path / "o"), *flags]) == 2
     assert word in _one_line(capsys)
 
@@ -102,7 +106,7 @@ def test_missing_ray_is_one_line(tmp_path, capsys, monkeypatch):
         return real_import(name, *a, **k)
 
     monkeypatch.setattr(builtins, "__import__", fake_import)
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     code = main(
         ["batch", str(lqr_spec(tmp_path, 2.0)), "--ray", "local", "--out", str(tmp_path / "o")]
     )
@@ -170,7 +174,7 @@ def test_local_batch_equals_alone_with_a_killed_worker_and_resumes(tmp_path, mon
     assert "lqr_2" in res.table and "certified" in res.table
 
     # rerun with the same --out: nothing to do, no pool
-    monkeypatch.setattr(distributed, "make_pool", _no_pool)
+    monkeypatch.setattr(pool_mod, "make_pool", _no_pool)
     again = run_batch(specs, BatchOptions(workers=2, out=out, progress=False))
     assert [r["mode"] for r in again.rows] == ["resumed"] * 3
     assert again.exit_code == 0

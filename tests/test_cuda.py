@@ -104,7 +104,7 @@ def test_verify_on_cuda_same_verdict_as_cpu(tmp_path, rho, status):
 
 
 def test_batch_subdomains_on_cuda(tmp_path):
-    from lyapverify.batch import BatchOptions, run_batch
+    from lyapverify.jobs import BatchOptions, run_batch
 
     ok, bad = verify_spec(tmp_path, "ok", 5.0), verify_spec(tmp_path, "bad", 30.0, pgd_starts=1)
     res = run_batch(

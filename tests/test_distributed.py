@@ -12,19 +12,20 @@ import pytest
 import torch
 from batch_specs import lqr_spec, verify_spec
 
-from lyapverify import distributed
-from lyapverify.batch import BatchOptions, run_batch
-from lyapverify.distributed import (
+from lyapverify.jobs import (
+    BatchOptions,
     Event,
     Outcome,
     Pool,
     Task,
-    _guarded,
     bab_on_boxes,
     chunk_len,
     chunk_volume,
+    run_batch,
     split_chunk,
 )
+from lyapverify.jobs import pool as pool_mod
+from lyapverify.jobs.worker import guarded
 from lyapverify.run import run_spec
 from lyapverify.tasks import RunContext
 
@@ -48,7 +49,7 @@ def _kill_first(kind: str, killed: list):
 # --------------------------------------------------------------------------------------
 def test_bab_on_boxes_conserves_volume(tmp_path):
     from lyapverify.bab import BaBConfig, BaBState, BranchAndBound, ConditionGraph
-    from lyapverify.distributed import state_frontier
+    from lyapverify.jobs import state_frontier
     from lyapverify.problem import problem_from_spec
     from lyapverify.spec import load_spec
 
@@ -151,7 +152,7 @@ class InProcessPool(Pool):
         evs = []
         for w, t in list(self.running.items()):
             del self.running[w]
-            status, value, msg, tb = _guarded(t, self.cache)
+            status, value, msg, tb = guarded(t, self.cache)
             evs.append(Event("done", w, t, Outcome(status, value, msg, tb)))
         return evs
 
@@ -161,7 +162,7 @@ class InProcessPool(Pool):
 
 def test_subdomain_timeout_is_unknown_with_undecided_volume(tmp_path, monkeypatch):
     """Out of time: unknown, and what is proven + undecided covers the region."""
-    monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool())
+    monkeypatch.setattr(pool_mod, "make_pool", lambda *a, **k: InProcessPool())
     spec = verify_spec(tmp_path, "short", 5.0, timeout=0.05)
     res = run_batch(
         [spec], BatchOptions(workers=1, out=tmp_path / "o", split="always", progress=False)
@@ -244,7 +245,7 @@ def _assert_resumed_to_the_end(kinds: list, rep: dict, ckpt) -> None:
 
 def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
     """Ctrl-C mid-search checkpoints the open boxes; the rerun finishes the same proof."""
-    monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool(1))
+    monkeypatch.setattr(pool_mod, "make_pool", lambda *a, **k: InProcessPool(1))
     # CROWN alone: with the exact-V bounds the proof fits in one slice (nothing to interrupt)
     spec = verify_spec(tmp_path, "ok", 5.0, extra_verifier=", quadratic: off")
     out = tmp_path / "o"
@@ -274,7 +275,7 @@ def test_subdomain_job_resumes_after_an_interrupt(tmp_path, monkeypatch):
 def test_timed_out_subdomain_job_goes_on_with_a_larger_timeout(tmp_path, monkeypatch):
     """Out of time: unknown, the open boxes stay checkpointed; a rerun with a larger
     ``--timeout`` resumes them (no new prepare) and finishes the same proof."""
-    monkeypatch.setattr(distributed, "make_pool", lambda *a, **k: InProcessPool(1))
+    monkeypatch.setattr(pool_mod, "make_pool", lambda *a, **k: InProcessPool(1))
     spec = verify_spec(tmp_path, "ok", 5.0, extra_verifier=", quadratic: off")
     out = tmp_path / "o"
     first: list = []
