@@ -163,3 +163,23 @@ def install(spec: Any, stage: Path, rho: float, force: bool) -> tuple[Path, Path
     vspec.parent.mkdir(parents=True, exist_ok=True)
     vspec.write_text(verify_spec_text(spec, out_dir, vspec, rho))
     return out_dir, vspec
+
+
+def result_rows(report: dict[str, Any]) -> list[list[Any]]:
+    """The terminal table's rows of a synthesize report's outcome: the certified volume, the
+    final verification and where the models went."""
+    rows: list[list[Any]] = []
+    roa = report.get("roa")
+    if roa:
+        rows.append(
+            [
+                "certified volume",
+                f"{roa['volume']:.2f} +- {roa['std']:.2f} of {roa['domain_volume']:.4g}",
+            ]
+        )
+    v = report.get("verification")
+    if v:
+        rows.append(["verification", f"{v['status']} by {v['by']} in {v['seconds']:.1f} s"])
+    if report.get("models"):
+        rows.append(["models", report["models"]["dir"]])
+    return rows

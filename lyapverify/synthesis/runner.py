@@ -51,6 +51,7 @@ from lyapverify.synthesis.output import (
     export_models,
     install,
     level_text,
+    result_rows,
     run_verifier,
     verify_spec_text,
 )
@@ -662,17 +663,5 @@ def _table(report: dict[str, Any]) -> str:
         ],
         ["rho", report.get("rho")],
     ]
-    roa = report.get("roa")
-    if roa:
-        rows.append(
-            [
-                "certified volume",
-                f"{roa['volume']:.2f} +- {roa['std']:.2f} of {roa['domain_volume']:.4g}",
-            ]
-        )
-    v = report.get("verification")
-    if v:
-        rows.append(["verification", f"{v['status']} by {v['by']} in {v['seconds']:.1f} s"])
-    if report.get("models"):
-        rows.append(["models", report["models"]["dir"]])
+    rows.extend(result_rows(report))
     return format_table(rows, ["synthesize", ""])

@@ -51,6 +51,7 @@ from lyapverify.synthesis.output import (
     export_models,
     install,
     level_text,
+    result_rows,
     run_verifier,
     verify_spec_text,
 )
@@ -535,19 +536,7 @@ def _table(report: dict[str, Any]) -> str:
                 f"clean level {r['clean_level']:.3f}",
             ]
         )
-    roa = report.get("roa")
-    if roa:
-        rows.append(
-            [
-                "certified volume",
-                f"{roa['volume']:.2f} +- {roa['std']:.2f} of {roa['domain_volume']:.4g}",
-            ]
-        )
-    v = report.get("verification")
-    if v:
-        rows.append(["verification", f"{v['status']} by {v['by']} in {v['seconds']:.1f} s"])
-    if report.get("models"):
-        rows.append(["models", report["models"]["dir"]])
+    rows.extend(result_rows(report))
     if report.get("reason"):
         rows.append(["reason", report["reason"]])
     return format_table(rows, ["synthesize", ""])
