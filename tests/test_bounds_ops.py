@@ -261,7 +261,7 @@ def test_reciprocal_of_interval_containing_zero_is_unbounded_not_nan():
 
 
 def test_softmax_upper_bound_at_the_corner_found_by_hypothesis():
-    """The box a random draw of test_operator_containment found in stop 22's CI: row 1 of
+    """The box a random draw of test_operator_containment found in CI: row 1 of
     c = (1.75, 0.5), w = (0, 1.5), i.e. x0 in [-3.25, -0.25], x1 = -0.5 (zero width). IBP
     summed the Exp intervals as centre +- radius; with u ~ 1.6e5 >> l ~ 2 that rounding cost
     l in float32 and put the bound 3.4e-4 below the value at the corner."""

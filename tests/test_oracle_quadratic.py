@@ -19,7 +19,7 @@ from lyapverify.problem import problem_from_spec
 from lyapverify.spec import load_spec
 from lyapverify.unroll import violation
 
-M1 = REPO / "specs" / "candidates" / "quadrotor2d_dt005_M1.yaml"
+M1 = REPO / "specs" / "quadrotor2d_M1.yaml"  # the Appendix F plant, M = 1
 
 
 def _tool():
@@ -115,12 +115,10 @@ def test_non_affine_plant_is_refused(oracle):
 def test_cli_bad_input_is_one_line(capsys):
     tool = _tool()
     with pytest.raises(SystemExit) as e:
-        tool.main(
-            [str(REPO / "specs" / "candidates" / "quadrotor2d_dt005_M2.yaml"), "--samples", "10"]
-        )
+        tool.main([str(REPO / "specs" / "quadrotor2d_yang_M2.yaml"), "--samples", "10"])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "condition.M" in err and "quadrotor2d_dt005_M2.yaml" in err
+    assert "condition.M" in err and "quadrotor2d_yang_M2.yaml" in err
 
 
 CANDIDATE = REPO / "tests" / "data" / "quadrotor2d" / "thin_bad_set_M1" / "verify.yaml"

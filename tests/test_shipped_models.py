@@ -122,7 +122,7 @@ def test_a_shipped_controller_that_is_not_the_proven_one_is_caught(tmp_path):
     SCALED_TOL."""
     from lyapverify.export import to_onnx
 
-    spec = REPO / "specs" / "quadrotor2d_M2.yaml"
+    spec = REPO / "specs" / "quadrotor2d_yang_M2.yaml"
     model = load_spec(spec).model
     problem = problem_from_spec(model)
     x = _samples(problem, 2048)

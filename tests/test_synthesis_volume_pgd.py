@@ -702,7 +702,7 @@ def test_start_is_the_shipped_lqr_reference_pair(tmp_path):
 @pytest.mark.slow
 def test_M3_stage_reproduces_the_first_selections_of_the_shipped_M3_pair(tmp_path):
     """Stage 0 of the Yang-plant M = 3 spec from the shipped LQR reference level (73.9) gives
-    the clean levels that models/quadrotor2d_M3/train.json logged at steps 0, 100 and 200."""
+    the clean levels that models/quadrotor2d_yang_M3/train.json logged at steps 0, 100 and 200."""
     spec = load_spec(REPO / "specs" / "synthesize_quadrotor2d_yang_M3.yaml").model
     v = spec.volume_pgd
     st = v.stages[0].model_copy(update={"steps": 201})
@@ -712,7 +712,7 @@ def test_M3_stage_reproduces_the_first_selections_of_the_shipped_M3_pair(tmp_pat
     )
     ctx = RunContext(spec_path=tmp_path / "s.yaml", out_dir=tmp_path, progress=False)
     res = staged.run_stage(spec, 0, staged._start(spec, 0, ctx, None), None, 0, math.inf, ctx)
-    ref = json.loads((REPO / "models" / "quadrotor2d_M3" / "train.json").read_text())["log"]
+    ref = json.loads((REPO / "models" / "quadrotor2d_yang_M3" / "train.json").read_text())["log"]
     got = [(r["step"], r["clean_level"]) for r in res["log"]]
     assert got == [(r["step"], r["clean_level"]) for r in ref[: len(got)]] and len(got) == 3
 

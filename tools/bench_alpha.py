@@ -7,7 +7,7 @@ Runs shipped verify specs in-process, once with ``alpha_gap: <gap>`` and once wi
 ``alpha_gap: 0`` (everything else as shipped; ROA Monte Carlo cut to 10^5 samples;
 ``--timeout`` caps each run). Prints, per spec, status, BaB domains, alpha-CROWN boxes and
 verify time of both, and the ratios baseline / alpha (a lower bound when the baseline ends
-``unknown``). Spec names are relative to ``specs/`` (``candidates/quadrotor2d_M1`` works).
+``unknown``). Spec names are relative to ``specs/``.
 """
 
 from __future__ import annotations

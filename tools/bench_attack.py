@@ -6,7 +6,7 @@ thread, float32, on: the Appendix F networks (controller 2-8-8-8-1, V = |phi(x) 
 ||(eps I + R^T R) x||_1 with phi 2-16-16-8-1, untrained, seeded) for M = 1 and M = 3, and the
 LQR reference pair of ``specs/pendulum_lqr_M3.yaml`` (M = 3). Median of ``--repeat`` calls after
 one warm-up call, for the default call and for the search phase alone (``relative=False,
-refine=0``, the attack before stop 22), with their ratio.
+refine=0``, without the refinement rounds), with their ratio.
 
 usage: python tools/bench_attack.py [--repeat 5] [--device cpu|cuda] [--starts 4096] [--steps 50]
 """
@@ -50,7 +50,8 @@ def appendix_f_problem(M: int) -> VerificationProblem:
     )
 
 
-BASELINE = {"relative": False, "refine": 0.0}  # the search phase alone (before stop 22)
+# the search phase alone (no relative score, no refinement)
+BASELINE = {"relative": False, "refine": 0.0}
 
 
 def timed(problem, device, starts, steps, repeat, **kw) -> tuple[float, int]:

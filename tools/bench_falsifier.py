@@ -3,7 +3,7 @@
 
 For each spec, :func:`lyapverify.attack.falsified_level` runs twice on the same seeds:
 ``baseline`` is the search phase alone on the plain violation (``relative=False,
-refine=0``, the attack before stop 22), ``default`` is :func:`find_counterexamples` as it
+refine=0``, without the refinement rounds), ``default`` is :func:`find_counterexamples` as it
 ships (relative score, 4 refinement rounds). A lower falsified level is a better falsifier:
 every level above it is false, with a float64-confirmed witness. Prints both levels, their
 ratio and the seconds of each.

@@ -47,7 +47,6 @@ SPECS = [
 def bench_text(text: str, key: str, value: str) -> str:
     """A spec's text with absolute model paths, the ROA cut to 10^5 samples and
     ``verifier.<key>: <value>`` (replacing the key's old value)."""
-    text = text.replace("../../models/", "../models/")  # specs/candidates/
     text = text.replace("../models/", f"{(REPO / 'models').resolve()}/")
     text = re.sub(r"(?m)^roa:.*$", "roa: {samples: 100000, trials: 1, plot: false}", text)
     m = re.search(r"(?m)^verifier: \{(.*)\}$", text)

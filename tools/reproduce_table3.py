@@ -17,7 +17,7 @@ verified here. Such rows say ``from_report`` (and ``resumed`` when the report's 
 a checkpoint: its times are that run's alone).
 
 usage:
-  python tools/reproduce_table3.py [--systems pendulum path_tracking quadrotor2d] [--M 1 2 3]
+  python tools/reproduce_table3.py [--systems pendulum path_tracking quadrotor2d quadrotor2d_yang] [--M 1 2 3]
                                    [--timeout S] [--json OUT] [--train-seeds N]
                                    [--reports R.json ...]
 """
@@ -46,9 +46,16 @@ PAPER = {
     ("quadrotor2d", 2): (109.1, 2.0, 3858.7),
     ("quadrotor2d", 3): (113.7, 2.0, 5628.6),
 }
-# strongest published one-step results (certified training, 2025-26), from the issue
-ONE_STEP = {"pendulum": 505.0, "path_tracking": 20.8, "quadrotor2d": 54.0}
-DOMAIN = {"pendulum": 576.0, "path_tracking": 36.0, "quadrotor2d": 2714.3}
+# the quadrotor rows on both plants against the paper's one set of quadrotor rows: `quadrotor2d`
+# is the plant Appendix F states (dt 0.05, explicit Euler), `quadrotor2d_yang` Yang et al.'s
+# benchmark plant (dt 0.01, midpoint positions)
+PAPER.update({("quadrotor2d_yang", M): PAPER[("quadrotor2d", M)] for M in (1, 2, 3)})
+DOMAIN = {
+    "pendulum": 576.0,
+    "path_tracking": 36.0,
+    "quadrotor2d": 2714.3,
+    "quadrotor2d_yang": 2714.3,
+}
 
 
 def verify_row(spec: Path, timeout: float | None) -> dict:
@@ -168,7 +175,11 @@ def fmt(v, nd=1):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--systems", nargs="+", default=["pendulum", "path_tracking", "quadrotor2d"])
+    ap.add_argument(
+        "--systems",
+        nargs="+",
+        default=["pendulum", "path_tracking", "quadrotor2d", "quadrotor2d_yang"],
+    )
     ap.add_argument("--M", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--timeout", type=float, default=None, help="verifier seconds per row")
     ap.add_argument("--train-seeds", type=int, default=0)
@@ -239,7 +250,6 @@ def table(rows: list[dict]) -> str:
                 r.get("status"),
                 f"{fmt(r.get('volume'))} +- {fmt(r.get('std'), 2)}",
                 f"{fmt(r.get('paper_volume'))} +- {fmt(r.get('paper_std'))}",
-                fmt(ONE_STEP.get(r["system"])) if r["M"] == 1 else "",
                 fmt(r.get("verify_s"))
                 + (" (resumed run)" if r.get("resumed") else "")
                 + (f" ({r['workers']} workers)" if r.get("workers", 1) > 1 else ""),
@@ -255,7 +265,6 @@ def table(rows: list[dict]) -> str:
         "status",
         "ours (MC 10 seeds)",
         "paper",
-        "best 1-step",
         "verify s (CPU)",
         "paper s (GPU)",
         "ours over train seeds",
