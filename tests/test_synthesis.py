@@ -564,3 +564,21 @@ def test_loop_with_the_project_verifier(tmp_path):
     assert all(r["certified_rho"] is not None for r in rounds)
     if len(rounds) > 1:
         assert rounds[1]["train_rho"] == pytest.approx(rounds[0]["certified_rho"])
+
+
+def test_synthesis_prints_its_phases_with_the_round_count_and_the_time_limit(tmp_path, capsys):
+    """With progress on, the run says what it does before round 1 (method, rounds, time limit)
+    and names each round as r/N when it trains and when it verifies."""
+    from lyapverify.synthesis import run
+
+    d = _linear_spec(tmp_path)
+    d["loop"] = {**d.get("loop", {}), "rounds": 1}
+    d["train"] = {**d["train"], "time_limit": 300}
+    spec_file = tmp_path / "synth.yaml"
+    spec_file.write_text(yaml.safe_dump(d))
+    ctx = RunContext(spec_path=spec_file, out_dir=tmp_path / "art", progress=True)
+    run(load_spec(spec_file).model, ctx)
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("synthesize:")]
+    assert err and "up to 1 rounds" in err[0] and "time limit 300 s" in err[0]
+    assert any("round 1/1: training" in ln for ln in err)
+    assert any("round 1/1: verifying at rho" in ln for ln in err)

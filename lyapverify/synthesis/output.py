@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -183,3 +184,16 @@ def result_rows(report: dict[str, Any]) -> list[list[Any]]:
     if report.get("models"):
         rows.append(["models", report["models"]["dir"]])
     return rows
+
+
+def say(progress: bool, message: str) -> None:
+    """A phase line on stderr (``synthesize: ...``) when progress is shown."""
+    if progress:
+        print(f"synthesize: {message}", file=sys.stderr, flush=True)
+
+
+def limit_text(seconds: float | None) -> str:
+    """``time limit 1200 s`` or ``no time limit``."""
+    return (
+        "no time limit" if seconds is None or seconds == math.inf else f"time limit {seconds:g} s"
+    )

@@ -51,8 +51,10 @@ from lyapverify.synthesis.output import (
     export_models,
     install,
     level_text,
+    limit_text,
     result_rows,
     run_verifier,
+    say,
     verify_spec_text,
 )
 from lyapverify.synthesis.train import Synthesizer, bounded_graph
@@ -367,9 +369,16 @@ def synthesize(  # noqa: C901 - the train -> verify -> grow-rho loop
         if checkpoint is not None:
             _save(checkpoint, syn, loop)
 
+    n_rounds = int(sp.loop.rounds)
+    say(
+        progress,
+        f"training ({sp.train.method}), up to {n_rounds} rounds; {limit_text(sp.train.time_limit)}"
+        " for training",
+    )
     while not loop["done"] and loop["round"] < sp.loop.rounds:
         r = loop["round"]
         steps = sp.train.steps if r == 0 else sp.train.retrain_steps
+        say(progress, f"round {r + 1}/{n_rounds}: training {steps} steps at rho {syn._level():.6g}")
         t0 = time.monotonic()
         train_deadline = min(deadline, t0 + max(t_limit - loop["train_seconds"], 0.0))
         base_time = loop["train_seconds"]
@@ -384,7 +393,7 @@ def synthesize(  # noqa: C901 - the train -> verify -> grow-rho loop
             steps - loop["round_steps"],
             deadline=train_deadline,
             checkpoint=ckpt,
-            desc=f"round {r}",
+            desc=f"round {r + 1}/{n_rounds}",
         )
         if sp.train.method == "certified" and sp.train.consolidate_steps > 0:
             # every box bounded at the final weights; train on the open ones before the check
@@ -402,6 +411,7 @@ def synthesize(  # noqa: C901 - the train -> verify -> grow-rho loop
         # -- verify at the current level, grow it -------------------------------------
         tv = time.monotonic()
         rho0 = float(syn._level())
+        say(progress, f"round {r + 1}/{n_rounds}: verifying at rho {rho0:.6g}")
         found = checker.search(syn.partition, rho0, seed=syn.seed * 7919 + 97 * r)
         loop["verify_seconds"] += time.monotonic() - tv
         added = 0

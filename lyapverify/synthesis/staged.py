@@ -51,8 +51,10 @@ from lyapverify.synthesis.output import (
     export_models,
     install,
     level_text,
+    limit_text,
     result_rows,
     run_verifier,
+    say,
     verify_spec_text,
 )
 from lyapverify.synthesis.volume_pgd import (
@@ -436,6 +438,7 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
     art = ctx.artifact_dir()
     ppath = art / PROGRESS
     saved = _load_progress(ppath, spec, seed) if ctx.resume else None
+    say(ctx.progress, f"start: the LQR pair and its level; {limit_text(timeout)} for the job")
     start = _start(spec, seed, ctx, saved)
     done = saved or {"key": _key(spec, seed), "start": start["info"]}
     for key in ("stage_specs", "pairs", "rows", "logs"):
@@ -448,6 +451,9 @@ def run(spec: Any, ctx: RunContext) -> TaskResult:
         if time.monotonic() > deadline:
             break
         pair = done["pairs"][-1] if done["pairs"] else None
+        say(
+            ctx.progress, f"stage {i + 1}/{len(stages)}: M = {stages[i].M}, {stages[i].steps} steps"
+        )
         res = run_stage(spec, i, start, pair, seed, deadline, ctx)
         if res["stopped"]:  # past the deadline: the stage is not finished
             break
@@ -492,6 +498,10 @@ def _finish(spec, ctx, seed, start, done, report) -> TaskResult:
     pair = _final_pair(spec, start, done["pairs"][-1])
     stage_dir = art / "models"
     tf = time.monotonic()
+    say(
+        ctx.progress,
+        f"proof: the verifier at rho {', '.join(f'{r:g}' for r in spec.volume_pgd.levels)}",
+    )
     rho, vspec, checks, tries = prove(spec, pair, stage_dir, ctx)
     report["timing"]["final_verify_s"] = time.monotonic() - tf
     report["verification"] = tries[-1] if tries else None
